@@ -1,0 +1,1 @@
+"""Pure algorithms on arrays and typed records; no file I/O here."""

@@ -1,0 +1,263 @@
+"""The ``railsight`` command line: thin commands that parse, call a stage, and summarise.
+
+User errors (``RailsightError``) are printed as one line without a traceback
+and exit with the error's code; see :mod:`railsight.errors`.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from railsight import __version__
+from railsight.errors import ParameterError, RailsightError
+
+app = typer.Typer(
+    name="railsight",
+    help="Map railway track from a locomotive camera and GNSS: calibrate, ingest, key frames, "
+    "reconstruct, orthophoto, rails and gauge.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+console = Console(stderr=True)
+out = Console()
+
+
+class RichStageProgress:
+    """Shows a stage's progress as a rich progress bar."""
+
+    def __init__(self, progress: Progress, label: str) -> None:
+        self._progress = progress
+        self._label = label
+        self._task: TaskID | None = None
+
+    def start(self, total: float | None, description: str) -> None:
+        """Begin a task of ``total`` units."""
+        text = f"{self._label}: {description}"
+        if self._task is None:
+            self._task = self._progress.add_task(text, total=total)
+        else:
+            self._progress.reset(self._task, total=total, description=text)
+
+    def advance(self, amount: float = 1.0) -> None:
+        """Report progress."""
+        if self._task is not None:
+            self._progress.advance(self._task, amount)
+
+
+def _progress_bar() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}/{task.total:.0f}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+@app.callback()
+def _root(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log what each stage does.")] = False,
+    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    if version:
+        out.print(f"railsight {__version__}")
+        raise typer.Exit(0)
+
+
+@app.command()
+def simulate(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the campaign into (must not exist, or use --overwrite).")],
+    preset: Annotated[str, typer.Option(help="Scenario: demo, paper-10kph, paper-30kph, test-small, test-curve, two-track.")] = "demo",
+    speed_kph: Annotated[Optional[float], typer.Option("--speed-kph", help="Train speed in km/h (paper: 10, 20, 30, 40).")] = None,
+    length_m: Annotated[Optional[float], typer.Option("--length-m", help="Length of the simulated corridor in metres.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Random seed; the same seed gives the same campaign.")] = None,
+    radius_m: Annotated[Optional[float], typer.Option("--radius-m", help="Radius of the circular curve in metres (>= 100; 0 = straight).")] = None,
+    crs: Annotated[Optional[str], typer.Option(help="Projected CRS of the world and the survey files, e.g. EPSG:32636.")] = None,
+    gnss_noise: Annotated[Optional[str], typer.Option("--gnss-noise", help="GNSS noise model: rtk (about 2 cm) or standalone (about 2 m, drifting).")] = None,
+    gnss_rate_hz: Annotated[Optional[float], typer.Option("--gnss-rate-hz", help="GNSS fix rate, 1 to 10 Hz.")] = None,
+    second_track: Annotated[Optional[bool], typer.Option("--second-track/--single-track", help="Add a second track 4.5 m beside the first.")] = None,
+    gauge_defect: Annotated[Optional[bool], typer.Option("--gauge-defect/--no-gauge-defect", help="Add a +20 mm gauge widening over 8 m.")] = None,
+    gcp_spacing_m: Annotated[Optional[float], typer.Option("--gcp-spacing-m", help="Distance between ground control targets along the line.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUT_DIR if it exists.")] = False,
+) -> None:
+    """Write a synthetic field campaign (video, GNSS, chessboards, GCPs, survey) with its exact truth."""
+    from railsight.sim.campaign import simulate_campaign
+    from railsight.sim.presets import campaign_spec
+
+    spec = campaign_spec(
+        preset,
+        speed_kph=speed_kph,
+        length_m=length_m,
+        seed=seed,
+        radius_m=radius_m,
+        crs=crs,
+        gnss_noise=gnss_noise,
+        gnss_rate_hz=gnss_rate_hz,
+        second_track=second_track,
+        gauge_defect=gauge_defect,
+        gcp_spacing_m=gcp_spacing_m,
+    )
+    with _progress_bar() as bar:
+        summary = simulate_campaign(out_dir, spec, RichStageProgress(bar, "simulate"), overwrite=overwrite)
+    out.print(f"campaign written to [bold]{out_dir}[/bold]: {summary}")
+
+
+@app.command()
+def init(
+    project: Annotated[Path, typer.Argument(help="Project folder to create.")],
+    campaign: Annotated[Optional[Path], typer.Option(help="Campaign folder laid out as DESIGN.md describes.")] = None,
+    video: Annotated[Optional[list[Path]], typer.Option(help="Video file(s), if no --campaign.")] = None,
+    gnss: Annotated[Optional[list[Path]], typer.Option(help="GNSS log(s): NMEA, GPX, CSV or the GoPro MP4 itself.")] = None,
+    camera: Annotated[Optional[Path], typer.Option(help="camera.json from an earlier calibration.")] = None,
+    gcps: Annotated[Optional[Path], typer.Option(help="Ground control CSV (id,e,n,h,kind).")] = None,
+    survey: Annotated[Optional[Path], typer.Option(help="Total-station survey CSV (id,e,n,h,kind).")] = None,
+    crs: Annotated[Optional[str], typer.Option(help="EPSG:XXXX of the survey and outputs, or 'auto' (UTM zone of the data).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing project's settings.")] = False,
+) -> None:
+    """Create a project folder with railsight.yaml holding every setting."""
+    from railsight.config import settings_for_inputs, validate_crs
+    from railsight.errors import InputError
+    from railsight.io.campaign import read_campaign
+    from railsight.project import create_project
+
+    if campaign is None and not video:
+        raise ParameterError("give --campaign DIR or --video FILE", hint="see 'railsight init --help'")
+    for path in [*(video or []), *(gnss or []), *(p for p in (camera, gcps, survey) if p is not None)]:
+        if not path.is_file():
+            raise InputError(f"{path}: no such file")
+    if crs is not None:
+        crs = validate_crs(crs)
+    found = read_campaign(campaign) if campaign is not None else None
+    settings = settings_for_inputs(
+        campaign=found, video=video, gnss=gnss, camera=camera, gcps=gcps, survey=survey, crs=crs
+    )
+    created = create_project(project, settings, overwrite=overwrite)
+    out.print(f"project created: [bold]{created.config_path}[/bold]")
+    out.print(f"next: railsight run {project}")
+
+
+@app.command()
+def calibrate(
+    images: Annotated[Optional[list[Path]], typer.Argument(help="Chessboard photos, or a project folder.")] = None,
+    pattern: Annotated[Optional[str], typer.Option(help="Inner corners as COLSxROWS, e.g. 9x6.")] = None,
+    square_mm: Annotated[Optional[float], typer.Option("--square-mm", help="Side of one square in mm.")] = None,
+    output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Where to write camera.json.")] = None,
+    model: Annotated[str, typer.Option(help="Lens model: opencv (k1 k2 k3 p1 p2) or fisheye.")] = "opencv",
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing camera.json.")] = False,
+    force: Annotated[bool, typer.Option(help="In a project: rerun even if up to date.")] = False,
+) -> None:
+    """Calibrate the camera from chessboard photos (Zhang's method, OpenCV)."""
+    if images and len(images) == 1 and images[0].is_dir() and (images[0] / "railsight.yaml").is_file():
+        _run_one_stage("calibrate", images[0], force)
+        return
+    from railsight.stages.calibrate import calibrate_files, parse_pattern
+
+    if not images:
+        raise ParameterError("give chessboard photos (or a project folder)", hint="see 'railsight calibrate --help'")
+    if pattern is None or square_mm is None or output is None:
+        raise ParameterError("--pattern, --square-mm and -o are needed with photos", hint="e.g. --pattern 9x6 --square-mm 30 -o camera.json")
+    if output.exists() and not overwrite:
+        raise ParameterError(f"{output}: exists already", hint="use --overwrite to replace it")
+    cols, rows = parse_pattern(pattern)
+    result = calibrate_files(images, cols, rows, square_mm, output, model=model)
+    out.print(result.describe() if hasattr(result, "describe") else f"camera written to {output}")
+
+
+def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
+    from railsight.pipeline import run_stage, stage_by_name
+    from railsight.project import open_project
+
+    project = open_project(project_dir)
+    stage = stage_by_name(name)
+    with _progress_bar() as bar:
+        report = run_stage(stage, project, project.settings(), RichStageProgress(bar, name), force=force)
+    _print_reports([report])
+
+
+def _print_reports(reports: list) -> None:
+    table = Table(title="railsight run")
+    table.add_column("stage")
+    table.add_column("outcome")
+    table.add_column("seconds", justify="right")
+    table.add_column("notes")
+    for rep in reports:
+        notes = rep.reason if rep.outcome != "ran" else "; ".join(rep.warnings)
+        table.add_row(rep.name, rep.outcome, f"{rep.seconds:.1f}", notes)
+    out.print(table)
+
+
+@app.command()
+def run(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    from_stage: Annotated[Optional[str], typer.Option("--from", help="First stage to run.")] = None,
+    until_stage: Annotated[Optional[str], typer.Option("--until", help="Last stage to run.")] = None,
+    force: Annotated[bool, typer.Option(help="Rerun the selected stages even if up to date.")] = False,
+) -> None:
+    """Run the pipeline's stages in order, skipping those whose inputs and settings are unchanged."""
+    from railsight.pipeline import run_pipeline
+    from railsight.project import open_project
+
+    proj = open_project(project)
+    with _progress_bar() as bar:
+        reports = run_pipeline(
+            proj, from_stage, until_stage, force, progress_for=lambda st: RichStageProgress(bar, st.name)
+        )
+    _print_reports(reports)
+
+
+@app.command()
+def demo(
+    out_dir: Annotated[Path, typer.Argument(help="Folder for the demo campaign and project.")] = Path("demo"),
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = False,
+) -> None:
+    """Simulate the demo corridor, run every stage, and print where the outputs are."""
+    from railsight.config import settings_for_inputs
+    from railsight.io.campaign import read_campaign
+    from railsight.pipeline import run_pipeline
+    from railsight.project import create_project
+    from railsight.sim.campaign import simulate_campaign
+    from railsight.sim.presets import campaign_spec
+
+    campaign_dir = out_dir / "campaign"
+    project_dir = out_dir / "project"
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise ParameterError(f"{out_dir}: exists already", hint="use --overwrite, or name another folder")
+    with _progress_bar() as bar:
+        simulate_campaign(campaign_dir, campaign_spec("demo"), RichStageProgress(bar, "simulate"), overwrite=True)
+        project = create_project(project_dir, settings_for_inputs(campaign=read_campaign(campaign_dir)), overwrite=True)
+        reports = run_pipeline(project, force=True, progress_for=lambda st: RichStageProgress(bar, st.name))
+    _print_reports(reports)
+    out.print(f"campaign: [bold]{campaign_dir.resolve()}[/bold]")
+    out.print(f"project:  [bold]{project_dir.resolve()}[/bold]")
+    for rep in reports:
+        if rep.outcome == "ran":
+            out.print(f"  {rep.name}: {project.root}")
+
+
+def main() -> None:
+    """Entry point: run the app, turning user errors into one line and an exit code."""
+    # Standalone mode lets the CLI library report usage errors itself (exit 2).
+    try:
+        app()
+    except RailsightError as exc:
+        console.print(f"[bold red]error:[/bold red] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        console.print("interrupted")
+        sys.exit(130)

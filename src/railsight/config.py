@@ -1,0 +1,272 @@
+"""Typed, validated settings of a project (``railsight.yaml``).
+
+Every setting has a default; ``railsight init`` writes them all out with their
+descriptions as comments.  An unknown or mistyped key is an error that names
+the key and lists the valid ones, so a typo never silently falls back to a
+default.  Settings are pydantic models (pydantic already comes with typer) with
+``extra="forbid"``; each stage reads only its own section.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from railsight.errors import ConfigError, ParameterError
+
+CONFIG_FILENAME = "railsight.yaml"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+def validate_crs(value: str) -> str:
+    """Return ``value`` normalised (``EPSG:XXXX`` upper-case, or ``auto``) if pyproj knows it.
+
+    Raises
+    ------
+    ParameterError
+        If the code is not a CRS pyproj knows.
+    """
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    text = str(value).strip()
+    if text.lower() == "auto":
+        return "auto"
+    if text.isdigit():
+        text = f"EPSG:{text}"
+    try:
+        CRS.from_user_input(text)
+    except CRSError:
+        raise ParameterError(f"unknown CRS {value!r}", hint="give an EPSG code such as EPSG:32636, or 'auto'") from None
+    return text.upper() if text.lower().startswith("epsg:") else text
+
+
+class LeverArm(_Section):
+    """Camera position relative to the GNSS antenna, in the body frame (metres)."""
+
+    forward: float = Field(8.0, description="camera ahead of the antenna (m)")
+    right: float = Field(0.0, description="camera right of the antenna (m)")
+    up: float = Field(-1.5, description="camera above the antenna (m); negative: below")
+
+
+class Board(_Section):
+    """The calibration chessboard."""
+
+    cols: int = Field(9, ge=2, description="inner corners along a row")
+    rows: int = Field(6, ge=2, description="inner corners along a column")
+    square_mm: float = Field(30.0, gt=0, description="side of one square (mm)")
+
+
+class GcpTargets(_Section):
+    """How ground control targets look in the images."""
+
+    type: Literal["aruco", "none"] = Field("aruco", description="target kind: aruco markers, or none")
+    dictionary: str = Field("DICT_4X4_50", description="OpenCV ArUco dictionary name")
+    size_m: float = Field(0.6, gt=0, description="side of the marker's black square (m)")
+
+
+class ProjectSection(_Section):
+    """Where the outputs live in the world, and which line speed applies."""
+
+    crs: str = Field("EPSG:32636", description="EPSG code of survey files and outputs, or 'auto' (UTM zone of the data)")
+    line_speed_kph: float = Field(100.0, gt=0, description="line speed; selects the gauge tolerance class")
+
+    @field_validator("crs")
+    @classmethod
+    def _check_crs(cls, value: str) -> str:
+        try:
+            return validate_crs(value)
+        except ParameterError as exc:
+            raise ValueError(exc.message) from None
+
+
+class Inputs(_Section):
+    """The field data; relative paths are relative to the project folder."""
+
+    campaign: str | None = Field(None, description="campaign folder the inputs came from")
+    video: list[str] = Field(default_factory=list, description="video files (MP4)")
+    gnss: list[str] = Field(default_factory=list, description="GNSS logs: NMEA, GPX, CSV, or a GoPro MP4 with GPS5")
+    camera: str | None = Field(None, description="camera.json from an earlier calibration (skips calibrate)")
+    calibration_images: list[str] = Field(default_factory=list, description="chessboard photos")
+    gcps: str | None = Field(None, description="ground control CSV id,e,n,h,kind")
+    gcp_list: str | None = Field(None, description="ODM gcp_list.txt with hand-picked image observations")
+    survey: str | None = Field(None, description="total-station survey CSV id,e,n,h,kind")
+    board: Board = Field(default_factory=Board)
+    gcp_targets: GcpTargets = Field(default_factory=GcpTargets)
+    lever_arm_m: LeverArm = Field(default_factory=LeverArm)
+
+
+class CalibrateSettings(_Section):
+    """Camera calibration from chessboard photos (Zhang's method)."""
+
+    model: Literal["opencv", "fisheye"] = Field("opencv", description="lens model: opencv (k1 k2 k3 p1 p2) or fisheye")
+    min_views: int = Field(6, ge=3, description="fewest usable views to accept a calibration")
+    outlier_factor: float = Field(3.0, gt=1, description="drop a view whose RMS exceeds this times the median")
+
+
+class Settings(_Section):
+    """All settings of a project; one section per concern."""
+
+    project: ProjectSection = Field(default_factory=ProjectSection)
+    inputs: Inputs = Field(default_factory=Inputs)
+    calibrate: CalibrateSettings = Field(default_factory=CalibrateSettings)
+
+    def section_hash(self, name: str) -> str:
+        """Hash of one section's values (and the project section), for skip-if-unchanged."""
+        payload = {"project": self.project.model_dump(mode="json"), name: getattr(self, name).model_dump(mode="json")}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _format_location(loc: tuple[int | str, ...]) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def _valid_keys(model: type[BaseModel], loc: tuple[int | str, ...]) -> list[str]:
+    current: type[BaseModel] | None = model
+    for part in loc[:-1]:
+        if current is None or not isinstance(part, str) or part not in current.model_fields:
+            return []
+        annotation = current.model_fields[part].annotation
+        current = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+    return sorted(current.model_fields) if current is not None else []
+
+
+def settings_from_mapping(data: dict[str, Any] | None, source: str = CONFIG_FILENAME) -> Settings:
+    """Validate a mapping of settings (as read from YAML).
+
+    Raises
+    ------
+    ConfigError
+        Naming the first unknown or invalid key, and what is valid there.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of sections, found {type(data).__name__}")
+    try:
+        return Settings.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        key = _format_location(err["loc"])
+        if err["type"] == "extra_forbidden":
+            valid = ", ".join(_valid_keys(Settings, err["loc"]))
+            raise ConfigError(f"{source}: unknown setting '{key}'", hint=f"valid keys here: {valid}") from None
+        raise ConfigError(f"{source}: setting '{key}': {err['msg']}") from None
+
+
+def load_settings(path: Path) -> Settings:
+    """Read and validate ``railsight.yaml``."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no settings file", hint="create the project with 'railsight init'") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where} is not valid YAML", hint="fix the syntax or re-create it with 'railsight init'") from None
+    return settings_from_mapping(data, source=str(path))
+
+
+def settings_to_yaml(settings: Settings) -> str:
+    """Render every setting, defaults included, with descriptions as comments."""
+    lines = ["# railsight project settings; every key is listed with its value.", ""]
+
+    def emit(model: BaseModel, indent: int) -> None:
+        pad = "  " * indent
+        for name, field in type(model).model_fields.items():
+            value = getattr(model, name)
+            if isinstance(value, BaseModel):
+                doc = (type(value).__doc__ or "").strip().splitlines()
+                if doc:
+                    lines.append(f"{pad}# {doc[0]}")
+                lines.append(f"{pad}{name}:")
+                emit(value, indent + 1)
+                if indent == 0:
+                    lines.append("")
+                continue
+            if field.description:
+                lines.append(f"{pad}# {field.description}")
+            dumped = yaml.safe_dump({name: value}, default_flow_style=True, width=10_000).strip()
+            if dumped.startswith("{") and dumped.endswith("}"):
+                dumped = dumped[1:-1]
+            lines.append(f"{pad}{dumped}")
+
+    emit(settings, 0)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def settings_for_inputs(
+    *,
+    campaign: Any = None,
+    video: list[Path] | None = None,
+    gnss: list[Path] | None = None,
+    camera: Path | None = None,
+    gcps: Path | None = None,
+    survey: Path | None = None,
+    crs: str | None = None,
+) -> Settings:
+    """Settings for a new project: defaults, then the campaign's values, then explicit ones.
+
+    Parameters
+    ----------
+    campaign
+        A :class:`railsight.io.campaign.CampaignFiles` (its ``campaign.json``
+        values fill ``project`` and ``inputs``), or None.
+    video, gnss, camera, gcps, survey
+        Explicit input files; they override the campaign's.
+    crs
+        ``EPSG:XXXX`` or ``auto``; overrides the campaign's ``crs``.
+
+    Raises
+    ------
+    ConfigError
+        If the campaign's values are invalid (naming the key).
+    """
+    data: dict[str, Any] = {"project": {}, "inputs": {}}
+
+    def paths(items: list[Path] | None) -> list[str]:
+        return [str(Path(p).resolve()) for p in items or []]
+
+    if campaign is not None:
+        info = dict(campaign.info)
+        if "crs" in info:
+            data["project"]["crs"] = str(info["crs"])
+        if "line_speed_kph" in info:
+            data["project"]["line_speed_kph"] = info["line_speed_kph"]
+        inputs = data["inputs"]
+        inputs["campaign"] = str(Path(campaign.root).resolve())
+        inputs["video"] = paths(campaign.videos)
+        inputs["gnss"] = paths(campaign.gnss)
+        inputs["calibration_images"] = paths(campaign.calibration_images)
+        for key, value in (("gcps", campaign.gcps), ("gcp_list", campaign.gcp_list), ("survey", campaign.survey)):
+            if value is not None:
+                inputs[key] = str(Path(value).resolve())
+        if campaign.board:
+            inputs["board"] = {k: campaign.board[k] for k in ("cols", "rows", "square_mm") if k in campaign.board}
+        for key in ("lever_arm_m", "gcp_targets"):
+            if key in info:
+                inputs[key] = info[key]
+    if video:
+        data["inputs"]["video"] = paths(video)
+    if gnss:
+        data["inputs"]["gnss"] = paths(gnss)
+    if camera is not None:
+        data["inputs"]["camera"] = str(Path(camera).resolve())
+    if gcps is not None:
+        data["inputs"]["gcps"] = str(Path(gcps).resolve())
+    if survey is not None:
+        data["inputs"]["survey"] = str(Path(survey).resolve())
+    if crs is not None:
+        data["project"]["crs"] = crs
+    source = "campaign.json" if campaign is not None else "the command line"
+    return settings_from_mapping(data, source=source)

@@ -1,0 +1,245 @@
+"""Stage order, ``--from/--until``, skip-if-done and the stage protocol.
+
+A stage is a module in ``railsight.stages`` exposing ``STAGE``, a :class:`Stage`
+whose ``run(project, settings, progress)`` writes the stage's folder and returns
+a :class:`StageResult`.  The pipeline records every run in the manifest and
+skips a stage whose settings, inputs (external files and the outputs of the
+stages before it) and outputs are unchanged since its last successful run.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+from railsight.config import Settings
+from railsight.errors import ParameterError, ProjectError, RailsightError
+from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
+
+log = logging.getLogger(__name__)
+
+#: Stage modules in pipeline order; later issues append theirs.
+STAGE_MODULES: tuple[str, ...] = ("calibrate",)
+
+
+class Progress(Protocol):
+    """What a stage may tell the user about its progress."""
+
+    def start(self, total: float | None, description: str) -> None:
+        """Begin a (sub)task of ``total`` units (None: unknown)."""
+
+    def advance(self, amount: float = 1.0) -> None:
+        """Report ``amount`` more units done."""
+
+
+class NullProgress:
+    """A progress sink that shows nothing (library use, tests)."""
+
+    def start(self, total: float | None, description: str) -> None:  # noqa: D102
+        pass
+
+    def advance(self, amount: float = 1.0) -> None:  # noqa: D102
+        pass
+
+
+@dataclass
+class StageResult:
+    """What a stage returns: its output files, warnings for the user, a summary."""
+
+    outputs: list[Path]
+    warnings: list[str] = field(default_factory=list)
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A pipeline stage.
+
+    Attributes
+    ----------
+    name
+        Stage name = module name = CLI command.
+    folder
+        Output folder in the project (usually the name; ``calibrate`` writes ``calibration``).
+    section
+        Name of its settings section in :class:`~railsight.config.Settings`, if any.
+    after
+        Stages whose outputs it reads.
+    inputs
+        External input files it reads (fingerprinted for skip-if-unchanged).
+    run
+        The work: ``run(project, settings, progress) -> StageResult``.
+    applies
+        Returns None when the stage should run, or why it does not apply
+        (e.g. calibrate when a camera.json was given instead of photos).
+    """
+
+    name: str
+    folder: str
+    section: str | None
+    after: tuple[str, ...]
+    inputs: Callable[[Project, Settings], list[Path]]
+    run: Callable[[Project, Settings, Progress], StageResult]
+    applies: Callable[[Project, Settings], str | None] = lambda project, settings: None
+
+
+def registered_stages() -> list[Stage]:
+    """Return the stages in pipeline order."""
+    return [importlib.import_module(f"railsight.stages.{name}").STAGE for name in STAGE_MODULES]
+
+
+def stage_by_name(name: str) -> Stage:
+    """Return the stage called ``name``.
+
+    Raises
+    ------
+    ParameterError
+        If there is no such stage.
+    """
+    for stage in registered_stages():
+        if stage.name == name:
+            return stage
+    names = ", ".join(s.name for s in registered_stages())
+    raise ParameterError(f"unknown stage {name!r}", hint=f"stages are: {names}")
+
+
+def _settings_hash(stage: Stage, settings: Settings) -> str:
+    return settings.section_hash(stage.section) if stage.section else settings.section_hash("project")
+
+
+def _input_prints(stage: Stage, project: Project, settings: Settings, manifest: Manifest) -> dict[str, str]:
+    prints = fingerprint_paths(stage.inputs(project, settings))
+    for upstream in stage.after:
+        rec = manifest.get(upstream)
+        if rec is not None and rec.status == "done":
+            prints.update({f"{upstream}:{k}": v for k, v in rec.outputs.items()})
+    return prints
+
+
+def _relative_prints(project: Project, outputs: Sequence[Path]) -> dict[str, str]:
+    prints = fingerprint_paths([Path(p) for p in outputs])
+    root = str(project.root) + "/"
+    return {k[len(root):] if k.startswith(root) else k: v for k, v in prints.items()}
+
+
+def stale_reason(stage: Stage, project: Project, settings: Settings, manifest: Manifest) -> str | None:
+    """Why ``stage`` must run again, or None when its last run is still current."""
+    rec = manifest.get(stage.name)
+    if rec is None:
+        return "never ran"
+    if rec.status != "done":
+        return f"last run {rec.status}"
+    if rec.settings_hash != _settings_hash(stage, settings):
+        return "settings changed"
+    if rec.inputs != _input_prints(stage, project, settings, manifest):
+        return "inputs changed"
+    outputs = [project.root / name for name in rec.outputs]
+    if _relative_prints(project, outputs) != rec.outputs:
+        return "outputs changed or missing"
+    return None
+
+
+StageOutcome = Literal["ran", "skipped", "not applicable"]
+
+
+@dataclass
+class StageReport:
+    """How one stage fared in a pipeline run."""
+
+    name: str
+    outcome: StageOutcome
+    seconds: float = 0.0
+    reason: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+
+def run_stage(
+    stage: Stage,
+    project: Project,
+    settings: Settings,
+    progress: Progress | None = None,
+    force: bool = False,
+) -> StageReport:
+    """Run one stage unless its last run is current (or ``force``).
+
+    The manifest marks the stage ``running`` first, so an interrupted run is
+    never mistaken for a finished one; a user error marks it ``failed`` and is
+    re-raised.
+    """
+    progress = progress or NullProgress()
+    manifest = project.manifest()
+    not_applicable = stage.applies(project, settings)
+    if not_applicable:
+        return StageReport(stage.name, "not applicable", reason=not_applicable)
+    missing = [up for up in stage.after if (r := manifest.get(up)) is None or r.status != "done"]
+    if missing and not all(stage_by_name(m).applies(project, settings) for m in missing):
+        raise ProjectError(
+            f"stage '{stage.name}' needs the outputs of {', '.join(missing)}",
+            hint=f"run 'railsight run {project.root} --until {stage.name}'",
+        )
+    reason = "forced" if force else stale_reason(stage, project, settings, manifest)
+    if reason is None:
+        rec = manifest.get(stage.name)
+        return StageReport(stage.name, "skipped", reason="unchanged", warnings=list(rec.warnings) if rec else [])
+    inputs = _input_prints(stage, project, settings, manifest)
+    started = time.time()
+    record = StageRecord("running", _settings_hash(stage, settings), inputs, started=started)
+    manifest.set(stage.name, record)
+    log.info("stage %s: running (%s)", stage.name, reason)
+    try:
+        result = stage.run(project, settings, progress)
+    except RailsightError as exc:
+        record.status = "failed"
+        record.error = str(exc)
+        record.seconds = time.time() - started
+        manifest.set(stage.name, record)
+        raise
+    except BaseException:
+        record.status = "failed"
+        record.error = "interrupted or crashed"
+        record.seconds = time.time() - started
+        manifest.set(stage.name, record)
+        raise
+    record.status = "done"
+    record.outputs = _relative_prints(project, result.outputs)
+    record.seconds = time.time() - started
+    record.warnings = list(result.warnings)
+    record.summary = dict(result.summary)
+    manifest.set(stage.name, record)
+    return StageReport(stage.name, "ran", seconds=record.seconds, reason=reason, warnings=list(result.warnings))
+
+
+def select_stages(from_stage: str | None = None, until_stage: str | None = None) -> list[Stage]:
+    """The registered stages from ``from_stage`` to ``until_stage`` inclusive."""
+    stages = registered_stages()
+    names = [s.name for s in stages]
+    start = names.index(stage_by_name(from_stage).name) if from_stage else 0
+    stop = names.index(stage_by_name(until_stage).name) if until_stage else len(stages) - 1
+    if start > stop:
+        raise ParameterError(f"--from {from_stage} comes after --until {until_stage}", hint=f"stage order: {', '.join(names)}")
+    return stages[start : stop + 1]
+
+
+def run_pipeline(
+    project: Project,
+    from_stage: str | None = None,
+    until_stage: str | None = None,
+    force: bool = False,
+    progress_for: Callable[[Stage], Progress] | None = None,
+) -> list[StageReport]:
+    """Run the selected stages in order, skipping those that are current.
+
+    ``force`` reruns the selected stages; a stage rerun makes the stages after
+    it stale through their input fingerprints, so they rerun too.
+    """
+    settings = project.settings()
+    reports = []
+    for stage in select_stages(from_stage, until_stage):
+        progress = progress_for(stage) if progress_for else None
+        reports.append(run_stage(stage, project, settings, progress, force=force))
+    return reports

@@ -1,0 +1,165 @@
+"""Synchronising the video clock with GNSS time.
+
+The offset is ``gnss_time = video_time + offset``.  Without GoPro GPSU time in
+the file itself, it is found by correlating the speed seen in the video (the
+image motion of the ground, proportional to speed with an unknown scale) with
+the GNSS speed: the lag that best aligns the two profiles is the offset.  A
+train's speed must vary during the video for this to be observable; the
+result says how sharp the peak is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.errors import ProcessingError
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """The video-to-GNSS clock offset and how well it is known.
+
+    Attributes
+    ----------
+    offset_s
+        GNSS time of video time 0 (``gnss_time = video_time + offset_s``).
+    sigma_s
+        Its standard uncertainty, seconds.
+    method
+        ``gpsu`` (camera's own GPS time), ``speed-correlation``, or ``manual``.
+    correlation
+        Peak correlation of the speed profiles (1 = identical shape); NaN if not used.
+    """
+
+    offset_s: float
+    sigma_s: float
+    method: str
+    correlation: float = float("nan")
+
+
+def ground_motion_px(prev_gray: NDArray[np.uint8], gray: NDArray[np.uint8], mask: NDArray[np.uint8] | None = None) -> float:
+    """Median image motion (pixels) of tracked features between two frames.
+
+    For a camera moving forward over the ground, the motion of ground features
+    in a fixed part of the frame is proportional to the speed; the scale is
+    unknown but constant, which is all the correlation needs.
+
+    Returns NaN when fewer than 10 features could be tracked.
+    """
+    corners = cv2.goodFeaturesToTrack(prev_gray, maxCorners=300, qualityLevel=0.01, minDistance=6, mask=mask)
+    if corners is None or len(corners) < 10:
+        return float("nan")
+    moved, status, _err = cv2.calcOpticalFlowPyrLK(prev_gray, gray, corners, None, winSize=(15, 15), maxLevel=3)
+    ok = status.ravel() == 1
+    if ok.sum() < 10:
+        return float("nan")
+    flow = (moved - corners).reshape(-1, 2)[ok]
+    return float(np.median(np.linalg.norm(flow, axis=1)))
+
+
+def _pearson(a: FloatArray, b: FloatArray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    denom = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / denom) if denom > 0 else float("nan")
+
+
+def offset_from_speed_correlation(
+    video_t: FloatArray,
+    visual_speed: FloatArray,
+    gnss_t: FloatArray,
+    gnss_speed: FloatArray,
+    search: tuple[float, float] | None = None,
+    step_s: float | None = None,
+    min_overlap: float = 0.8,
+) -> ClockOffset:
+    """Find the offset that best aligns the visual and GNSS speed profiles.
+
+    Parameters
+    ----------
+    video_t, visual_speed
+        Video times and a quantity proportional to speed (any unit); NaNs ignored.
+    gnss_t, gnss_speed
+        GNSS times and speed (m/s), increasing times.
+    search
+        Range of offsets to try; default: every offset that keeps at least
+        ``min_overlap`` of the video inside the GNSS span.
+    step_s
+        Coarse search step; default: the median video sample interval.
+
+    Returns
+    -------
+    ClockOffset
+        With ``method="speed-correlation"``.
+
+    Raises
+    ------
+    ProcessingError
+        When the speed does not vary enough to fix the offset, or no lag fits.
+    """
+    good = np.isfinite(visual_speed)
+    vt = np.asarray(video_t, dtype=float)[good]
+    vs = np.asarray(visual_speed, dtype=float)[good]
+    if vt.size < 20:
+        raise ProcessingError("too few frames with measurable image motion to synchronise the clocks")
+    gt = np.asarray(gnss_t, dtype=float)
+    gs = np.asarray(gnss_speed, dtype=float)
+    if np.nanstd(gs) < 0.02 * max(float(np.nanmean(np.abs(gs))), 0.1) or np.std(vs) < 1e-6:
+        raise ProcessingError(
+            "the speed hardly varies, so the video clock cannot be matched to GNSS by speed",
+            hint="set ingest.clock_offset_s by hand, or use a GoPro file with GPS time",
+        )
+    step = float(step_s) if step_s else float(np.median(np.diff(vt)))
+    duration = vt[-1] - vt[0]
+    if search is None:
+        slack = (1.0 - min_overlap) * duration
+        search = (gt[0] - vt[0] - slack, gt[-1] - vt[-1] + slack)
+    lo, hi = search
+    if hi < lo:
+        raise ProcessingError("the GNSS log is shorter than the video; cannot synchronise by speed")
+    lags = np.arange(lo, hi + step / 2, step)
+
+    def score(lag: float) -> float:
+        tt = vt + lag
+        inside = (tt >= gt[0]) & (tt <= gt[-1])
+        if inside.mean() < min_overlap:
+            return -np.inf
+        return _pearson(vs[inside], np.interp(tt[inside], gt, gs))
+
+    scores = np.array([score(lag) for lag in lags])
+    if not np.isfinite(scores).any():
+        raise ProcessingError("no clock offset keeps the video inside the GNSS log")
+    best = int(np.nanargmax(np.where(np.isfinite(scores), scores, -np.inf)))
+    # Refine around the coarse peak (golden-section on the continuous score).
+    a, b = lags[max(best - 1, 0)], lags[min(best + 1, lags.size - 1)]
+    phi = (np.sqrt(5) - 1) / 2
+    c, d = b - phi * (b - a), a + phi * (b - a)
+    for _ in range(40):
+        if score(c) > score(d):
+            b = d
+        else:
+            a = c
+        c, d = b - phi * (b - a), a + phi * (b - a)
+    offset = 0.5 * (a + b)
+    peak = score(offset)
+    # Uncertainty of a time-delay estimate: residual noise over the speed slope,
+    # with the sample count reduced to the number of independent residuals.
+    tt = vt + offset
+    inside = (tt >= gt[0]) & (tt <= gt[-1])
+    g = np.interp(tt[inside], gt, gs)
+    slope, intercept = np.polyfit(g, vs[inside], 1)
+    resid = vs[inside] - (slope * g + intercept)
+    dg = np.gradient(g, tt[inside])
+    r = resid - resid.mean()
+    ac = np.correlate(r, r, "full")[r.size - 1 :] / max((r * r).sum(), 1e-12)
+    below = np.flatnonzero(ac < np.exp(-1))
+    corr_len = max(1, int(below[0]) if below.size else r.size)
+    info = (slope * slope) * float((dg * dg).sum()) / corr_len
+    sigma = float(np.sqrt(resid.var() / info)) if info > 0 else float("inf")
+    return ClockOffset(float(offset), sigma, "speed-correlation", float(peak))

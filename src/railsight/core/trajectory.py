@@ -1,0 +1,220 @@
+"""GNSS track → smoothed trajectory → per-frame camera positions, clips and stops.
+
+All functions are pure: arrays in projected coordinates (metres) and times in
+seconds on one clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.interpolate import make_smoothing_spline
+
+from railsight.errors import ProcessingError
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class TrackFixes:
+    """GNSS fixes in a projected CRS.
+
+    Attributes
+    ----------
+    t
+        Fix times, seconds (GNSS clock, e.g. POSIX UTC).
+    e, n, h
+        Antenna positions, metres.
+    """
+
+    t: FloatArray
+    e: FloatArray
+    n: FloatArray
+    h: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def subset(self, keep: BoolArray) -> TrackFixes:
+        """The fixes where ``keep`` is true."""
+        return TrackFixes(self.t[keep], self.e[keep], self.n[keep], self.h[keep])
+
+
+@dataclass(frozen=True)
+class SmoothTrack:
+    """A smoothed antenna trajectory that can be sampled at any time in its span."""
+
+    t0: float
+    t1: float
+    _splines: tuple[object, object, object]
+
+    def position(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Antenna ``e, n, h`` at times ``t``."""
+        se, sn, sh = self._splines
+        return se(t), sn(t), sh(t)  # type: ignore[operator]
+
+    def velocity(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Antenna velocity ``de/dt, dn/dt, dh/dt`` at times ``t``."""
+        se, sn, sh = self._splines
+        return se.derivative()(t), sn.derivative()(t), sh.derivative()(t)  # type: ignore[attr-defined]
+
+
+def sort_and_dedupe(fixes: TrackFixes) -> TrackFixes:
+    """Sort fixes by time and drop repeated timestamps (keep the first)."""
+    order = np.argsort(fixes.t, kind="stable")
+    t = fixes.t[order]
+    keep = np.ones(t.size, dtype=bool)
+    keep[1:] = np.diff(t) > 0
+    idx = order[keep]
+    return TrackFixes(fixes.t[idx], fixes.e[idx], fixes.n[idx], fixes.h[idx])
+
+
+def reject_outliers(
+    fixes: TrackFixes,
+    max_speed_mps: float = 70.0,
+    max_accel_mps2: float = 1.5,
+    noise_m: float = 0.05,
+    window: int = 7,
+) -> BoolArray:
+    """Flag fixes inconsistent with train dynamics.
+
+    A fix is kept when it lies close to a local quadratic through its
+    neighbours (leave-one-out, ``window`` fixes either side): a train cannot
+    leave such a curve by more than what ``max_accel_mps2`` allows within the
+    window, plus the receiver noise. Implied speeds above ``max_speed_mps`` are
+    rejected too.
+
+    Returns
+    -------
+    numpy.ndarray
+        Boolean mask, True for fixes to keep.
+    """
+    n = len(fixes)
+    keep = np.ones(n, dtype=bool)
+    if n < 5:
+        return keep
+    xyz = np.column_stack([fixes.e, fixes.n, fixes.h])
+    t = fixes.t
+    # Repeat until stable: a run of neighbouring outliers hides itself in the
+    # first pass, and is exposed once its members stop serving as neighbours.
+    for _ in range(5):
+        previous = keep.copy()
+        for i in range(n):
+            lo, hi = max(0, i - window), min(n, i + window + 1)
+            idx = np.r_[lo:i, i + 1 : hi]
+            idx = idx[previous[idx]]
+            if idx.size < 4:
+                continue
+            dt = t[idx] - t[i]
+            span = float(np.max(np.abs(dt)))
+            design = np.column_stack([np.ones_like(dt), dt, dt * dt])
+            coef, *_ = np.linalg.lstsq(design, xyz[idx], rcond=None)
+            resid = design @ coef - xyz[idx]
+            spread = float(np.median(np.linalg.norm(resid, axis=1)))
+            # A quadratic absorbs constant acceleration; what is left is noise plus
+            # the effect of changing acceleration, bounded by max_accel over the window.
+            allowed = 6.0 * max(noise_m, 1.5 * spread) + max_accel_mps2 * span * span / 8.0
+            keep[i] = np.linalg.norm(coef[0] - xyz[i]) <= allowed
+        if np.array_equal(keep, previous):
+            break
+    # Implied speeds between kept neighbours.
+    kept = np.flatnonzero(keep)
+    if kept.size >= 2:
+        d = np.linalg.norm(np.diff(xyz[kept, :2], axis=0), axis=1)
+        v = d / np.maximum(np.diff(t[kept]), 1e-6)
+        bad = np.flatnonzero(v > max_speed_mps)
+        keep[kept[bad + 1]] = False
+    return keep
+
+
+def smooth_track(fixes: TrackFixes, noise_m: float | None = None) -> SmoothTrack:
+    """Fit smoothing splines ``e(t), n(t), h(t)`` (penalty chosen by GCV).
+
+    Raises
+    ------
+    ProcessingError
+        With fewer than 5 fixes.
+    """
+    if len(fixes) < 5:
+        raise ProcessingError(f"only {len(fixes)} usable GNSS fixes; at least 5 are needed")
+    splines = tuple(make_smoothing_spline(fixes.t, values) for values in (fixes.e, fixes.n, fixes.h))
+    return SmoothTrack(float(fixes.t[0]), float(fixes.t[-1]), splines)  # type: ignore[arg-type]
+
+
+def heading_deg(ve: FloatArray, vn: FloatArray, min_speed_mps: float = 0.3) -> FloatArray:
+    """Grid heading (degrees clockwise from grid north) from velocity.
+
+    Below ``min_speed_mps`` the heading is undefined; it is carried over from
+    the nearest moving sample.
+    """
+    hd = np.degrees(np.arctan2(ve, vn)) % 360.0
+    moving = np.hypot(ve, vn) >= min_speed_mps
+    if not moving.any():
+        return np.full_like(hd, np.nan)
+    idx = np.arange(hd.size)
+    moving_idx = idx[moving]
+    pos = np.searchsorted(moving_idx, idx)
+    left = moving_idx[np.clip(pos - 1, 0, moving_idx.size - 1)]
+    right = moving_idx[np.clip(pos, 0, moving_idx.size - 1)]
+    nearest = np.where(np.abs(idx - left) <= np.abs(right - idx), left, right)
+    return hd[nearest]
+
+
+def apply_lever_arm(
+    e: FloatArray,
+    n: FloatArray,
+    h: FloatArray,
+    heading: FloatArray,
+    forward: float,
+    right: float,
+    up: float,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Camera positions from antenna positions and the body heading.
+
+    The lever arm is given in the body frame (forward, right, up); the body is
+    taken level: railway grades are a few per mille, so the body's pitch moves
+    the camera by millimetres over an 8 m lever arm.
+    """
+    hd = np.radians(heading)
+    s, c = np.sin(hd), np.cos(hd)
+    return e + forward * s + right * c, n + forward * c - right * s, h + up
+
+
+def group_clips(
+    speed: FloatArray,
+    stop_speed_mps: float = 0.5,
+    tolerance: float = 0.15,
+    min_frames: int = 15,
+) -> tuple[NDArray[np.int64], BoolArray]:
+    """Group frames into clips of near-constant speed; mark the stopped ones.
+
+    A new clip starts when the speed leaves ``±tolerance`` (relative) of the
+    running clip's median, or crosses the stop threshold. Clips shorter than
+    ``min_frames`` are merged into their predecessor.
+
+    Returns
+    -------
+    clip
+        Clip number per frame (0, 1, ...).
+    stopped
+        True for frames whose speed is below ``stop_speed_mps``.
+    """
+    stopped = speed < stop_speed_mps
+    clip = np.zeros(speed.size, dtype=np.int64)
+    current = 0
+    start = 0
+    for i in range(1, speed.size):
+        ref = float(np.median(speed[start:i]))
+        changed_state = stopped[i] != stopped[i - 1]
+        drift = not stopped[i] and abs(speed[i] - ref) > tolerance * max(ref, stop_speed_mps)
+        if changed_state or drift:
+            if i - start >= min_frames or current == 0 and i - start >= min_frames:
+                current += 1
+                start = i
+        clip[i] = current
+    # Renumber so clips are 0..k-1 with no gaps.
+    _, clip = np.unique(clip, return_inverse=True)
+    return clip.astype(np.int64), stopped

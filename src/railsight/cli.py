@@ -97,7 +97,6 @@ def simulate(
     overwrite: Annotated[bool, typer.Option(help="Replace OUT_DIR if it exists.")] = False,
 ) -> None:
     """Write a synthetic field campaign (video, GNSS, chessboards, GCPs, survey) with its exact truth."""
-    from railsight.sim.campaign import simulate_campaign
     from railsight.sim.presets import campaign_spec
 
     spec = campaign_spec(
@@ -113,6 +112,8 @@ def simulate(
         gauge_defect=gauge_defect,
         gcp_spacing_m=gcp_spacing_m,
     )
+    from railsight.sim.campaign import simulate_campaign
+
     with _progress_bar() as bar:
         summary = simulate_campaign(out_dir, spec, RichStageProgress(bar, "simulate"), overwrite=overwrite)
     out.print(f"campaign written to [bold]{out_dir}[/bold]: {summary}")
@@ -177,6 +178,30 @@ def calibrate(
     cols, rows = parse_pattern(pattern)
     result = calibrate_files(images, cols, rows, square_mm, output, model=model)
     out.print(result.describe() if hasattr(result, "describe") else f"camera written to {output}")
+
+
+@app.command()
+def ingest(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+    clock_offset_s: Annotated[
+        Optional[float],
+        typer.Option("--clock-offset-s", help="GNSS UTC (POSIX seconds) at video time 0; overrides ingest.clock_offset_s."),
+    ] = None,
+) -> None:
+    """Decode the video(s), read the GNSS log(s), synchronise, and write per-frame camera positions."""
+    if clock_offset_s is None:
+        _run_one_stage("ingest", project, force)
+        return
+    from railsight.pipeline import run_stage, stage_by_name
+    from railsight.project import open_project
+
+    proj = open_project(project)
+    settings = proj.settings()
+    settings = settings.model_copy(update={"ingest": settings.ingest.model_copy(update={"clock_offset_s": clock_offset_s})})
+    with _progress_bar() as bar:
+        report = run_stage(stage_by_name("ingest"), proj, settings, RichStageProgress(bar, "ingest"), force=force)
+    _print_reports([report])
 
 
 def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:

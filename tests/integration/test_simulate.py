@@ -144,3 +144,15 @@ def test_init_from_simulated_campaign(small_campaign: Path, tmp_path: Path) -> N
     assert data["inputs"]["lever_arm_m"] == {"forward": 8.0, "right": 0.0, "up": -1.5}
     assert len(data["inputs"]["calibration_images"]) >= 20
     assert "truth" not in json.dumps(data["inputs"])
+
+
+@pytest.mark.parametrize("speed_kph", [10.0, 20.0, 30.0, 40.0])
+def test_paper_speeds_all_work(tmp_path: Path, speed_kph: float) -> None:
+    spec = campaign_spec("test-small", speed_kph=speed_kph, length_m=3.0, image_scale=0.2, calibration_views=6)
+    summary = simulate_campaign(tmp_path / "c", spec)
+    poses = _rows(tmp_path / "c" / "truth" / "poses.csv")
+    speeds = np.array([float(r["speed_mps"]) for r in poses])
+    assert summary.frames == len(poses) == sum(1 for _ in iter_frames(tmp_path / "c" / "video.mp4"))
+    assert np.median(speeds) == pytest.approx(speed_kph / 3.6, rel=0.15)
+    distance = np.array([float(r["chainage_m"]) for r in poses])
+    assert distance[-1] - distance[0] == pytest.approx(3.0, abs=speed_kph / 3.6 / 30 + 0.01)

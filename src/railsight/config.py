@@ -112,16 +112,55 @@ class CalibrateSettings(_Section):
     outlier_factor: float = Field(3.0, gt=1, description="drop a view whose RMS exceeds this times the median")
 
 
+class IngestSettings(_Section):
+    """Video decoding, GNSS reading, clock synchronisation and per-frame positions."""
+
+    clock_offset_s: float | None = Field(
+        None, description="GNSS time minus video time (s); null: estimate it (GoPro GPS time, else speed correlation)"
+    )
+    clock_offset_sigma_s: float = Field(0.0, ge=0, description="uncertainty of a hand-set clock_offset_s (s), for the report")
+    min_fix_quality: int = Field(1, ge=0, description="drop GNSS fixes of lower GGA quality (1 any fix, 4 RTK fixed only)")
+    gopro_min_fix: int = Field(3, ge=0, le=3, description="GoPro GPS5: drop samples with a lower fix (2 = 2-D, 3 = 3-D)")
+    gopro_max_precision: float = Field(500.0, gt=0, description="GoPro GPS5: drop samples with DOP x 100 above this")
+    nmea_date: str | None = Field(None, description="UTC date (YYYY-MM-DD) of NMEA logs that have GGA but no RMC/ZDA")
+    max_speed_mps: float = Field(70.0, gt=0, description="reject fixes implying a faster train (m/s)")
+    max_accel_mps2: float = Field(1.5, gt=0, description="reject fixes needing a larger acceleration (m/s2)")
+    gnss_noise_m: float = Field(0.05, gt=0, description="receiver noise floor for the outlier test (m)")
+    smoothing_s: float | None = Field(
+        None, gt=0, description="bandwidth of the track smoothing (s); null: chosen from the data by (fast) cross-validation"
+    )
+    max_gap_s: float = Field(2.0, gt=0, description="frames in a GNSS gap longer than this are flagged gnss_ok = false (s)")
+    heading_chord_m: float = Field(
+        12.0, ge=0, description="body heading = direction of the antenna track's chord this long (about the bogie spacing, m); 0: velocity"
+    )
+    stop_speed_mps: float = Field(0.5, ge=0, description="below this speed a frame counts as stopped (m/s)")
+    clip_speed_tolerance: float = Field(0.15, gt=0, description="a clip ends when the speed leaves +-this fraction of its median")
+    min_clip_frames: int = Field(15, ge=1, description="shorter clips are merged into the one before")
+    motion_sample_every: int = Field(3, ge=1, le=30, description="measure image motion on every n-th frame (speed correlation)")
+    motion_width: int = Field(160, ge=64, description="width of the gray frames used for image motion (px)")
+    motion_ground_fraction: float = Field(
+        0.45, gt=0.05, le=1.0, description="lower fraction of the image (the ground) where motion is measured"
+    )
+    sync_search_s: float = Field(
+        120.0, gt=0, description="with a creation_time in the video, search the offset within +-this of it (s)"
+    )
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
     project: ProjectSection = Field(default_factory=ProjectSection)
     inputs: Inputs = Field(default_factory=Inputs)
     calibrate: CalibrateSettings = Field(default_factory=CalibrateSettings)
+    ingest: IngestSettings = Field(default_factory=IngestSettings)
 
     def section_hash(self, name: str) -> str:
-        """Hash of one section's values (and the project section), for skip-if-unchanged."""
-        payload = {"project": self.project.model_dump(mode="json"), name: getattr(self, name).model_dump(mode="json")}
+        """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.
+
+        ``inputs`` is included because stages read its values (lever arm,
+        board, target description), not only the files it names.
+        """
+        payload = {key: getattr(self, key).model_dump(mode="json") for key in ("project", "inputs", name)}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -49,7 +49,9 @@ def test_section_hash_changes_only_with_its_section() -> None:
     base = Settings()
     other = settings_from_mapping({"calibrate": {"min_views": 8}})
     assert base.section_hash("calibrate") != other.section_hash("calibrate")
-    assert base.section_hash("inputs") == other.section_hash("inputs")
+    assert base.section_hash("project") == other.section_hash("project")
+    lever = settings_from_mapping({"inputs": {"lever_arm_m": {"forward": 7.5}}})
+    assert base.section_hash("calibrate") != lever.section_hash("calibrate")
 
 
 def test_load_settings_bad_yaml(tmp_path: Path) -> None:

@@ -43,16 +43,22 @@ class ClockOffset:
     correlation: float = float("nan")
 
 
-def ground_motion_px(prev_gray: NDArray[np.uint8], gray: NDArray[np.uint8], mask: NDArray[np.uint8] | None = None) -> float:
+def ground_motion_px(
+    prev_gray: NDArray[np.uint8],
+    gray: NDArray[np.uint8],
+    mask: NDArray[np.uint8] | None = None,
+    max_corners: int = 300,
+) -> float:
     """Median image motion (pixels) of tracked features between two frames.
 
     For a camera moving forward over the ground, the motion of ground features
     in a fixed part of the frame is proportional to the speed; the scale is
     unknown but constant, which is all the correlation needs.
 
-    Returns NaN when fewer than 10 features could be tracked.
+    Returns NaN when fewer than 10 features could be tracked.  ``max_corners``
+    bounds the cost (ingest uses about 100 on small frames).
     """
-    corners = cv2.goodFeaturesToTrack(prev_gray, maxCorners=300, qualityLevel=0.01, minDistance=6, mask=mask)
+    corners = cv2.goodFeaturesToTrack(prev_gray, maxCorners=max_corners, qualityLevel=0.01, minDistance=6, mask=mask)
     if corners is None or len(corners) < 10:
         return float("nan")
     moved, status, _err = cv2.calcOpticalFlowPyrLK(prev_gray, gray, corners, None, winSize=(15, 15), maxLevel=3)
@@ -163,3 +169,52 @@ def offset_from_speed_correlation(
     info = (slope * slope) * float((dg * dg).sum()) / corr_len
     sigma = float(np.sqrt(resid.var() / info)) if info > 0 else float("inf")
     return ClockOffset(float(offset), sigma, "speed-correlation", float(peak))
+
+
+def offset_from_gpsu(video_t: FloatArray, utc: FloatArray, min_sigma_s: float = 0.001) -> ClockOffset:
+    """Fit one robust ``utc = offset + video_t`` line to a GoPro's GPS time stamps.
+
+    GoPro writes one ``GPSU`` (UTC of a fix) per telemetry packet of about a
+    second; it is often stale (the last fix, not the packet's start) and
+    jitters by a fix period, and the first packets of a recording may carry a
+    time from before the fix settled.  The slope is fixed at one (both clocks
+    run at the same rate to a few ppm) and the intercept is the median of the
+    per-packet differences, refined as the mean of those within 3 robust
+    standard deviations.
+
+    Parameters
+    ----------
+    video_t
+        Video times (s) of the samples (or packet starts).
+    utc
+        Their GPSU-based UTC (POSIX s); NaN where a packet had no UTC.
+    min_sigma_s
+        Floor of the reported uncertainty (GPSU has a millisecond resolution).
+
+    Returns
+    -------
+    ClockOffset
+        ``method="gpsu"``; ``correlation`` is the fraction of packets kept.
+
+    Raises
+    ------
+    ProcessingError
+        When no sample has a valid UTC.
+    """
+    vt = np.asarray(video_t, dtype=float)
+    ut = np.asarray(utc, dtype=float)
+    good = np.isfinite(vt) & np.isfinite(ut)
+    if not good.any():
+        raise ProcessingError("the GoPro telemetry carries no valid GPS time (GPSU)")
+    diff = ut[good] - vt[good]
+    # Samples of one packet share its difference exactly: one value per packet,
+    # so that long packets do not outvote short ones and n counts packets.
+    packets = diff[np.r_[True, np.abs(np.diff(diff)) > 1e-4]]
+    med = float(np.median(packets))
+    mad = 1.4826 * float(np.median(np.abs(packets - med)))
+    scale = max(mad, min_sigma_s)
+    inliers = packets[np.abs(packets - med) <= 3.0 * scale]
+    offset = float(np.mean(inliers))
+    spread = float(np.std(inliers, ddof=1)) if inliers.size > 1 else scale
+    sigma = float(max(spread / np.sqrt(inliers.size), min_sigma_s))
+    return ClockOffset(offset, sigma, "gpsu", float(inliers.size / packets.size))

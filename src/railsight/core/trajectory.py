@@ -6,6 +6,7 @@ seconds on one clock.
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,11 +51,13 @@ class SmoothTrack:
     t0: float
     t1: float
     _splines: tuple[object, object, object]
+    _means: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def position(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Antenna ``e, n, h`` at times ``t``."""
         se, sn, sh = self._splines
-        return se(t), sn(t), sh(t)  # type: ignore[operator]
+        me, mn, mh = self._means
+        return se(t) + me, sn(t) + mn, sh(t) + mh  # type: ignore[operator]
 
     def velocity(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Antenna velocity ``de/dt, dn/dt, dh/dt`` at times ``t``."""
@@ -130,8 +133,22 @@ def reject_outliers(
     return keep
 
 
-def smooth_track(fixes: TrackFixes, noise_m: float | None = None) -> SmoothTrack:
-    """Fit smoothing splines ``e(t), n(t), h(t)`` (penalty chosen by GCV).
+def smooth_track(fixes: TrackFixes, noise_m: float | None = None, bandwidth_s: float | None = None) -> SmoothTrack:
+    """Fit smoothing splines ``e(t), n(t), h(t)``.
+
+    Parameters
+    ----------
+    fixes
+        At least 5 fixes, increasing times.
+    noise_m
+        Unused (kept for compatibility).
+    bandwidth_s
+        None: the penalty is chosen by generalised cross-validation (scipy's
+        GCV costs a Python loop per point and evaluation: seconds for a few
+        hundred fixes, minutes for an hour of 10 Hz).  A number: the penalty
+        that gives the spline's equivalent kernel this bandwidth,
+        ``lam = rate * bandwidth**4`` (Silverman 1984); the kernel is of
+        fourth order, so constant acceleration passes unbiased.
 
     Raises
     ------
@@ -140,8 +157,75 @@ def smooth_track(fixes: TrackFixes, noise_m: float | None = None) -> SmoothTrack
     """
     if len(fixes) < 5:
         raise ProcessingError(f"only {len(fixes)} usable GNSS fixes; at least 5 are needed")
-    splines = tuple(make_smoothing_spline(fixes.t, values) for values in (fixes.e, fixes.n, fixes.h))
-    return SmoothTrack(float(fixes.t[0]), float(fixes.t[-1]), splines)  # type: ignore[arg-type]
+    lam = None
+    if bandwidth_s is not None:
+        rate = (len(fixes) - 1) / max(float(fixes.t[-1] - fixes.t[0]), 1e-9)
+        lam = rate * float(bandwidth_s) ** 4
+    # Fit about the mean: UTM northings (10^6 m) under a strong penalty made
+    # scipy's solve lose decimetres on a straight constant-speed run.
+    means = tuple(float(np.mean(v)) for v in (fixes.e, fixes.n, fixes.h))
+    splines = tuple(
+        make_smoothing_spline(fixes.t, values - m, lam=lam) for values, m in zip((fixes.e, fixes.n, fixes.h), means, strict=True)
+    )
+    return SmoothTrack(float(fixes.t[0]), float(fixes.t[-1]), splines, means)  # type: ignore[arg-type]
+
+
+def fast_gcv_bandwidth(fixes: TrackFixes, candidates: FloatArray | None = None) -> float:
+    """Smoothing bandwidth (s) for :func:`smooth_track` by an approximate GCV on the horizontal track.
+
+    scipy's exact GCV loops in Python over the points for every trial; here
+    each trial is one fast banded fit, and the hat matrix's trace is taken
+    from the spline's equivalent filter ``1 / (1 + (h w)^4)`` on the ``n``
+    cosine frequencies of the span (exact for evenly spaced fixes, close
+    for GNSS logs).  GCV(h) = RSS/n / (1 - tr/n)^2, summed over e and n.
+
+    Parameters
+    ----------
+    fixes
+        At least 5 fixes.
+    candidates
+        Bandwidths to try, seconds (default 0.05 s to 20 s, log-spaced).
+
+    Returns
+    -------
+    float
+        The bandwidth with the smallest GCV score.
+    """
+    t = fixes.t
+    n = t.size
+    span = max(float(t[-1] - t[0]), 1e-9)
+    rate = (n - 1) / span
+    omega = np.pi * np.arange(n) / span
+    centred = [fixes.e - fixes.e.mean(), fixes.n - fixes.n.mean()]
+
+    def gcv(h: float) -> float:
+        edf = float(np.sum(1.0 / (1.0 + (h * omega) ** 4)))
+        if edf >= n - 1:
+            return np.inf
+        lam = rate * h**4
+        rss = sum(float(np.sum((make_smoothing_spline(t, v, lam=lam)(t) - v) ** 2)) for v in centred)
+        return rss / n / (1.0 - edf / n) ** 2
+
+    # Each trial is an O(n) fit: a coarse log grid, then a golden-section refinement.
+    hs = np.geomspace(0.05, 20.0, 9) if candidates is None else np.asarray(candidates, float)
+    scores = np.array([gcv(float(h)) for h in hs])
+    k = int(np.argmin(scores))
+    if candidates is not None:
+        return float(hs[k])
+    a, b = np.log(hs[max(k - 1, 0)]), np.log(hs[min(k + 1, hs.size - 1)])
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - phi * (b - a), a + phi * (b - a)
+    fc, fd = gcv(float(np.exp(c))), gcv(float(np.exp(d)))
+    for _ in range(5):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - phi * (b - a)
+            fc = gcv(float(np.exp(c)))
+        else:
+            a, c, fc = c, d, fd
+            d = a + phi * (b - a)
+            fd = gcv(float(np.exp(d)))
+    return float(np.exp(c if fc < fd else d))
 
 
 def heading_deg(ve: FloatArray, vn: FloatArray, min_speed_mps: float = 0.3) -> FloatArray:
@@ -183,6 +267,29 @@ def apply_lever_arm(
     return e + forward * s + right * c, n + forward * c - right * s, h + up
 
 
+class _RunningMedian:
+    """Median of a growing set of numbers (``np.median`` semantics: mean of the middle two)."""
+
+    def __init__(self) -> None:
+        self._low: list[float] = []  # max-heap (negated) of the lower half
+        self._high: list[float] = []  # min-heap of the upper half
+
+    def add(self, x: float) -> None:
+        if self._low and x > -self._low[0]:
+            heapq.heappush(self._high, x)
+        else:
+            heapq.heappush(self._low, -x)
+        if len(self._low) > len(self._high) + 1:
+            heapq.heappush(self._high, -heapq.heappop(self._low))
+        elif len(self._high) > len(self._low):
+            heapq.heappush(self._low, -heapq.heappop(self._high))
+
+    def value(self) -> float:
+        if len(self._low) > len(self._high):
+            return -self._low[0]
+        return 0.5 * (-self._low[0] + self._high[0])
+
+
 def group_clips(
     speed: FloatArray,
     stop_speed_mps: float = 0.5,
@@ -206,14 +313,21 @@ def group_clips(
     clip = np.zeros(speed.size, dtype=np.int64)
     current = 0
     start = 0
+    # The running clip's median is kept in two heaps (O(log n) per frame): a
+    # fresh np.median per frame made hour-long videos quadratic.
+    median = _RunningMedian()
+    if speed.size:
+        median.add(float(speed[0]))
     for i in range(1, speed.size):
-        ref = float(np.median(speed[start:i]))
+        ref = median.value()
         changed_state = stopped[i] != stopped[i - 1]
         drift = not stopped[i] and abs(speed[i] - ref) > tolerance * max(ref, stop_speed_mps)
         if changed_state or drift:
-            if i - start >= min_frames or current == 0 and i - start >= min_frames:
+            if i - start >= min_frames:
                 current += 1
                 start = i
+                median = _RunningMedian()
+        median.add(float(speed[i]))
         clip[i] = current
     # Renumber so clips are 0..k-1 with no gaps.
     _, clip = np.unique(clip, return_inverse=True)

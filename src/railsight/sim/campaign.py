@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -125,6 +124,7 @@ def motion_spec_for(spec: CampaignSpec) -> MotionSpec:
         fps=spec.fps,
         duration_s=spec.duration_s,
         start_chainage_m=START_CHAINAGE_M,
+        speed_variation=spec.speed_variation,
         camera_height_m=spec.camera_height_m,
         pitch_deg=spec.camera_pitch_deg,
         seed=spec.seed,

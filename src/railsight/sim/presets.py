@@ -56,6 +56,9 @@ class CampaignSpec:
         Exposure time, for motion blur.
     fps
         Video frame rate.
+    speed_variation
+        Relative amplitude of the driver's speed keeping (see
+        :class:`railsight.sim.motion.MotionSpec`).
     """
 
     preset: str = "demo"
@@ -78,6 +81,7 @@ class CampaignSpec:
     camera_pitch_deg: float = 12.0
     exposure_s: float = 1.0 / 500.0
     fps: float = 30.0
+    speed_variation: float = 0.08
 
     @property
     def speed_mps(self) -> float:
@@ -141,7 +145,8 @@ def validate_spec(spec: CampaignSpec) -> CampaignSpec:
     _check(spec.calibration_views >= 6, "calibration_views", "must be >= 6")
     _check(0.5 <= spec.camera_height_m <= 6, "camera_height_m", "must be between 0.5 and 6 m")
     _check(0 <= spec.camera_pitch_deg <= 45, "camera_pitch_deg", "must be between 0 and 45 degrees")
-    _check(0 < spec.exposure_s <= 0.5 / spec.fps * 2, "exposure_s", "must be > 0 and at most one frame period")
+    _check(0 < spec.exposure_s <= 1.0 / spec.fps, "exposure_s", "must be > 0 and at most one frame period")
+    _check(0 <= spec.speed_variation < 0.5, "speed_variation", "must be in [0, 0.5)")
     _check(1 <= spec.fps <= 240, "fps", "must be between 1 and 240")
     try:
         crs = validate_crs(spec.crs)

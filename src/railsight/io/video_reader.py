@@ -1,0 +1,368 @@
+"""Reading videos with PyAV: probe, and frames with their presentation times.
+
+Frame times come from each frame's presentation timestamp (``pts × time_base``,
+relative to the stream's start), never from ``index / fps``, so variable frame
+rate recordings are timed correctly.  Frames can be handed out as small
+grayscale images (scaled by libswscale inside the decoder's output path, which
+is much cheaper than converting full-size RGB) and only for the frames asked
+for, so that a caller measuring image motion on every n-th frame pays for the
+conversion on those only.
+
+A file cut off mid-way (a camera that lost power) keeps the frames that could
+be decoded and reports the cut in :attr:`FrameScan.warnings`; a file with no
+decodable frame is an :class:`~railsight.errors.InputError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.errors import InputError
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["FrameScan", "VideoFrame", "VideoInfo", "iter_frames", "probe_video", "scan_video"]
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What the container says about a video, before decoding.
+
+    Attributes
+    ----------
+    path
+        The file.
+    width, height
+        Frame size in pixels.
+    frame_count
+        Frames the container declares (0 when it does not say).
+    duration_s
+        Duration of the video stream in seconds (NaN when unknown).
+    fps
+        Average frame rate the container declares (NaN when unknown); for
+        information only: frame times come from presentation timestamps.
+    codec
+        Codec name, e.g. ``h264``.
+    creation_time
+        The container's ``creation_time`` metadata as POSIX seconds, or None.
+        Cameras' clocks are often seconds off or in local time: use it as a
+        coarse prior only.
+    start_s
+        Presentation time of the stream's start (subtracted from frame times).
+    """
+
+    path: Path
+    width: int
+    height: int
+    frame_count: int
+    duration_s: float
+    fps: float
+    codec: str
+    creation_time: float | None
+    start_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class VideoFrame:
+    """One decoded frame.
+
+    Attributes
+    ----------
+    index
+        Frame number in presentation order (0-based).
+    time_s
+        Presentation time in seconds from the stream's start.
+    gray
+        Downscaled grayscale image (uint8, ``height × width``) when it was
+        asked for, else None.
+    """
+
+    index: int
+    time_s: float
+    gray: NDArray[np.uint8] | None = None
+
+
+@dataclass
+class FrameScan:
+    """Result of :func:`scan_video`: every frame's time, and gray images of the chosen ones.
+
+    Attributes
+    ----------
+    info
+        The probe of the file.
+    times_s
+        Presentation time of every decoded frame, seconds, increasing.
+    gray
+        ``{frame index: gray image}`` for the frames selected.
+    truncated
+        True when decoding stopped early (file cut off or damaged).
+    warnings
+        One-line messages for the user (e.g. the file is cut off).
+    """
+
+    info: VideoInfo
+    times_s: FloatArray
+    gray: dict[int, NDArray[np.uint8]] = field(default_factory=dict)
+    truncated: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.times_s.size)
+
+
+def _open(path: Path):  # type: ignore[no-untyped-def]
+    import av
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such video file", hint="check inputs.video in railsight.yaml")
+    try:
+        container = av.open(str(path), metadata_errors="replace")
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise InputError(
+            f"{path}: cannot open the video ({exc.__class__.__name__}: {exc}); it may be cut off before its index was written",
+            hint="check the file plays; re-copy it from the camera",
+        ) from None
+    if not container.streams.video:
+        container.close()
+        raise InputError(f"{path}: has no video stream", hint="give the camera's MP4 file")
+    return container
+
+
+def _parse_creation_time(text: str | None) -> float | None:
+    if not text:
+        return None
+    try:
+        stamp = datetime.fromisoformat(text.strip().replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    if stamp.tzinfo is None:  # MP4 creation times are UTC by the standard
+        from datetime import timezone
+
+        stamp = stamp.replace(tzinfo=timezone.utc)
+    value = stamp.timestamp()
+    # A camera that never had its clock set writes 1904/1970: no information.
+    return value if value > 946_684_800 else None
+
+
+def probe_video(path: str | os.PathLike[str]) -> VideoInfo:
+    """Read a video's header: size, declared frame count, duration, fps, creation time.
+
+    Raises
+    ------
+    InputError
+        Missing file, not a video, or no video stream.
+    """
+    path = Path(path)
+    container = _open(path)
+    with container:
+        stream = container.streams.video[0]
+        ctx = stream.codec_context
+        tb = stream.time_base
+        start = float(stream.start_time * tb) if stream.start_time is not None and tb else 0.0
+        if stream.duration is not None and tb:
+            duration = float(stream.duration * tb)
+        elif container.duration:
+            duration = container.duration / 1e6
+        else:
+            duration = float("nan")
+        rate = stream.average_rate
+        created = stream.metadata.get("creation_time") or container.metadata.get("creation_time")
+        return VideoInfo(
+            path=path,
+            width=int(ctx.width),
+            height=int(ctx.height),
+            frame_count=int(stream.frames or 0),
+            duration_s=duration,
+            fps=float(rate) if rate else float("nan"),
+            codec=str(ctx.name),
+            creation_time=_parse_creation_time(created),
+            start_s=start,
+        )
+
+
+def gray_size(width: int, height: int, target_width: int) -> tuple[int, int]:
+    """Size of the downscaled gray image: ``target_width`` wide (even), aspect kept."""
+    w = min(int(target_width), width)
+    w -= w % 2
+    h = max(2, int(round(height * w / width)))
+    return w, h - h % 2
+
+
+#: 8-bit pixel formats whose first plane is the full-size luma (gray) image.
+_LUMA_FIRST = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"})
+
+
+def _small_gray(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
+    """Downscaled gray image of a decoded frame.
+
+    For YUV frames the luma plane *is* the gray image: area-averaging it with
+    OpenCV costs a fraction of a libswscale conversion of the whole frame.
+    """
+    if frame.format.name in _LUMA_FIRST:
+        plane = frame.planes[0]
+        luma = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
+        return cv2.resize(luma, size, interpolation=cv2.INTER_AREA)
+    small = frame.reformat(width=size[0], height=size[1], format="gray")
+    gray = small.to_ndarray()
+    return np.ascontiguousarray(gray[:, : size[0]]) if gray.shape[1] != size[0] else gray
+
+
+def iter_frames(
+    path: str | os.PathLike[str],
+    gray_width: int | None = None,
+    want_gray: Callable[[int], bool] | None = None,
+    threads: bool = True,
+    on_error: Callable[[str], None] | None = None,
+) -> Iterator[VideoFrame]:
+    """Decode a video's frames in presentation order with their times.
+
+    Parameters
+    ----------
+    path
+        The video.
+    gray_width
+        Width of the grayscale images to hand out (aspect kept); None: no
+        images, times only.
+    want_gray
+        ``want_gray(index)`` says whether frame ``index`` needs its gray
+        image; default: every frame (when ``gray_width`` is set).
+    threads
+        Let FFmpeg decode with frame and slice threads (``thread_type="AUTO"``).
+    on_error
+        Called with a message when decoding stops early on damaged data; the
+        frames decoded up to there have been yielded.  Default: log a warning.
+
+    Yields
+    ------
+    VideoFrame
+        With ``time_s`` relative to the stream's start.
+
+    Raises
+    ------
+    InputError
+        The file cannot be opened or has no video stream.
+    """
+    import av
+
+    path = Path(path)
+    container = _open(path)
+    with container:
+        stream = container.streams.video[0]
+        if threads:
+            stream.thread_type = "AUTO"
+        tb = stream.time_base
+        start = float(stream.start_time * tb) if stream.start_time is not None and tb else None
+        size = None
+        if gray_width is not None:
+            size = gray_size(stream.codec_context.width, stream.codec_context.height, gray_width)
+        index = 0
+        try:
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    # No timestamp (rare, raw streams): fall back to the best-effort one.
+                    ts = frame.time if frame.time is not None else float("nan")
+                else:
+                    ts = float(frame.pts * frame.time_base)
+                if start is None:
+                    start = ts
+                gray = None
+                if size is not None and (want_gray is None or want_gray(index)):
+                    gray = _small_gray(frame, size)
+                yield VideoFrame(index, ts - start, gray)
+                index += 1
+        except (av.FFmpegError, EOFError, OSError) as exc:
+            message = f"{path}: decoding stopped after {index} frames ({exc.__class__.__name__}); the file seems cut off or damaged"
+            if on_error is not None:
+                on_error(message)
+            else:
+                log.warning("%s", message)
+
+
+def scan_video(
+    path: str | os.PathLike[str],
+    gray_width: int | None = None,
+    gray_every: int = 1,
+    threads: bool = True,
+    progress: Callable[[int], None] | None = None,
+    on_gray: Callable[[int, float, NDArray[np.uint8]], None] | None = None,
+    info: VideoInfo | None = None,
+) -> FrameScan:
+    """Decode a whole video: every frame's time, and gray images of every ``gray_every``-th frame.
+
+    Parameters
+    ----------
+    path
+        The video.
+    gray_width
+        Width of the gray images; None: times only.
+    gray_every
+        Keep the gray image of frames ``0, k, 2k, ...``.
+    threads
+        Multithreaded decoding.
+    progress
+        Called with the number of frames decoded since the last call (every 32).
+    on_gray
+        If given, called as ``on_gray(index, time_s, image)`` for each selected
+        frame as it is decoded (e.g. to measure motion while decoding goes on),
+        and the images are not kept in :attr:`FrameScan.gray`.
+    info
+        The file's :func:`probe_video`, if the caller has it already (saves opening it again).
+
+    Returns
+    -------
+    FrameScan
+        Times and images; ``truncated`` and ``warnings`` say whether the file is cut off.
+
+    Raises
+    ------
+    InputError
+        No frame could be decoded, or the file cannot be opened.
+    """
+    path = Path(path)
+    info = info if info is not None else probe_video(path)
+    errors: list[str] = []
+    every = max(1, int(gray_every))
+    times: list[float] = []
+    gray: dict[int, NDArray[np.uint8]] = {}
+    for fr in iter_frames(path, gray_width, (lambda i: i % every == 0), threads, errors.append):
+        times.append(fr.time_s)
+        if fr.gray is not None:
+            if on_gray is not None:
+                on_gray(fr.index, fr.time_s, fr.gray)
+            else:
+                gray[fr.index] = fr.gray
+        if progress is not None and len(times) % 32 == 0:
+            progress(32)
+    if progress is not None and len(times) % 32:
+        progress(len(times) % 32)
+    if not times:
+        raise InputError(
+            f"{path}: no video frame could be decoded",
+            hint="the file is empty or damaged; re-copy it from the camera",
+        )
+    warnings = list(errors)
+    truncated = bool(errors)
+    if info.frame_count and len(times) < info.frame_count:
+        truncated = True
+        if not errors:
+            warnings.append(
+                f"{path}: only {len(times)} of the {info.frame_count} frames the file declares could be decoded; "
+                "it seems cut off (kept the decoded frames)"
+            )
+    t = np.asarray(times, dtype=np.float64)
+    # Decoders output frames in presentation order; equal or falling stamps mean a broken mux.
+    if t.size > 1 and np.any(np.diff(t) <= 0):
+        warnings.append(f"{path}: frame timestamps are not strictly increasing; repeated ones were kept in order")
+    return FrameScan(info=info, times_s=t, gray=gray, truncated=truncated, warnings=warnings)

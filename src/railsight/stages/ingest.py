@@ -1,0 +1,665 @@
+"""The ``ingest`` stage: video + GNSS → per-frame camera positions, clips, and a map of the track.
+
+Reads ``inputs.video`` (PyAV, frame times from presentation timestamps) and
+``inputs.gnss`` (NMEA 0183, GPX, CSV, or a GoPro MP4's own GPS5 telemetry,
+recognised by content), and writes into ``ingest/``:
+
+``frames.csv``
+    One row per decoded frame: ``frame, video_time_s, utc, e, n, h,
+    heading_deg, speed_mps, clip, gnss_ok`` (DESIGN.md), then ``stopped``
+    and ``video`` (index into ``inputs.video``; frame numbers run on across
+    videos, ``video_time_s`` is the time within its own video).  ``utc`` is
+    ISO 8601; ``e, n, h`` are the camera centre in the project CRS, empty
+    where the frame lies outside the GNSS track.
+``trajectory.gpkg``
+    Layers ``gnss_fixes`` (every fix, ``kept`` false for rejected
+    outliers), ``antenna_track`` (the smoothed antenna line),
+    ``camera_positions`` (per frame) and ``clips`` (one line per clip).
+``ingest.json``
+    CRS (the EPSG code chosen when ``project.crs`` is ``auto``), the clock
+    offset of every video with its uncertainty and method, counts of fixes
+    read / rejected / bad lines, and the coverage.
+
+Clock synchronisation (``gnss_time = video_time + offset``), per video, first
+that applies: ``ingest.clock_offset_s`` set by hand; the camera's own GPS time
+when the video's telemetry is among the GNSS inputs (one robust line through
+all GPSU stamps); correlating the image motion of the ground with the GNSS
+speed (the MP4's ``creation_time``, if any, only narrows the search window).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import IngestSettings, Settings
+from railsight.core.frames import FramePositions, MotionMeter, frame_positions, utm_epsg
+from railsight.core.timesync import ClockOffset, offset_from_gpsu, offset_from_speed_correlation
+from railsight.core.trajectory import (
+    SmoothTrack, TrackFixes, fast_gcv_bandwidth, reject_outliers, smooth_track, sort_and_dedupe,
+)
+from railsight.errors import InputError, ParameterError, ProcessingError
+from railsight.io.atomic import write_json_atomic, write_text_atomic
+from railsight.io.gpkg import line_layer, point_layer, write_gpkg
+from railsight.io.video_reader import FrameScan, scan_video
+from railsight.pipeline import Progress, Stage, StageResult
+from railsight.project import Project
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["STAGE", "GnssData", "GnssSource", "detect_gnss_kind", "read_gnss", "run"]
+
+GnssKind = str  # "nmea" | "gpx" | "csv" | "gopro"
+
+
+# ----------------------------------------------------------------------------- GNSS input
+
+
+@dataclass(frozen=True)
+class GnssSource:
+    """One GNSS input file and what was read from it.
+
+    Attributes
+    ----------
+    path
+        The file.
+    kind
+        ``nmea``, ``gpx``, ``csv`` or ``gopro``.
+    fixes
+        Fixes kept by the reader.
+    records
+        Lines (NMEA/CSV), points (GPX) or samples (GoPro) read.
+    bad
+        Lines/records/packets skipped as malformed or with a bad checksum.
+    dropped_quality
+        Fixes dropped for their fix quality or precision.
+    clock
+        GoPro only: the offset of this file's own video clock to GPS time.
+    """
+
+    path: Path
+    kind: GnssKind
+    fixes: int
+    records: int
+    bad: int
+    dropped_quality: int
+    clock: ClockOffset | None = None
+
+
+@dataclass
+class GnssData:
+    """The fixes of all GNSS inputs, merged, in one projected CRS.
+
+    Attributes
+    ----------
+    crs
+        The CRS of ``e, n`` (``EPSG:XXXX``; resolved when ``auto`` was asked).
+    crs_auto
+        True when the CRS was chosen from the data.
+    utc
+        POSIX seconds of each fix, increasing.
+    lat, lon
+        WGS 84 degrees.
+    e, n, h
+        Projected coordinates and ellipsoidal height (h NaN where unknown).
+    quality
+        Fix quality (GGA code; GoPro: the GPS fix type).
+    source
+        Index into ``sources`` of each fix.
+    sources
+        The files read.
+    """
+
+    crs: str
+    crs_auto: bool
+    utc: FloatArray
+    lat: FloatArray
+    lon: FloatArray
+    e: FloatArray
+    n: FloatArray
+    h: FloatArray
+    quality: NDArray[np.int16]
+    source: NDArray[np.int64]
+    sources: list[GnssSource] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.utc.size)
+
+    def gopro_clock(self, path: Path) -> ClockOffset | None:
+        """The GPS clock offset of a GoPro file among the sources, if it is one."""
+        for src in self.sources:
+            if src.clock is not None and _same_file(src.path, path):
+                return src.clock
+        return None
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return Path(a).resolve() == Path(b).resolve()
+
+
+def detect_gnss_kind(path: str | os.PathLike[str]) -> GnssKind:
+    """Recognise a GNSS file by its content (MP4, GPX/XML, NMEA sentences, else CSV).
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file.
+    """
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            head = fh.read(4096)
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such GNSS file", hint="check inputs.gnss in railsight.yaml") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the GNSS file ({exc.strerror or exc})") from None
+    if head[4:8] == b"ftyp" or p.suffix.lower() in (".mp4", ".mov", ".360"):
+        return "gopro"
+    text = head.decode("latin-1").lstrip("\ufeff\xef\xbb\xbf \t\r\n")
+    if text.startswith("<") or p.suffix.lower() == ".gpx":
+        return "gpx"
+    lines = [ln for ln in text.splitlines()[:20] if ln.strip()]
+    if any("$" in ln and "*" in ln for ln in lines) or p.suffix.lower() in (".nmea", ".nma", ".ubx.nmea"):
+        return "nmea"
+    return "csv"
+
+
+def _project(lon: FloatArray, lat: FloatArray, h: FloatArray, crs: str) -> tuple[FloatArray, FloatArray, FloatArray]:
+    from pyproj import CRS, Transformer
+
+    src = CRS.from_epsg(4979)
+    dst = CRS.from_user_input(crs)
+    if not dst.is_projected:
+        raise ParameterError(f"project.crs {crs} is not a projected CRS (metres)", hint="give a UTM or national grid EPSG code, or 'auto'")
+    tr = Transformer.from_crs(src, dst.to_3d(), always_xy=True)
+    known = np.isfinite(h)
+    # An unknown height must not poison the horizontal conversion: convert at 0, restore NaN.
+    e, n, hh = tr.transform(lon, lat, np.where(known, h, 0.0))
+    return np.asarray(e, float), np.asarray(n, float), np.where(known, np.asarray(hh, float), np.nan)
+
+
+def read_gnss(
+    paths: list[Path],
+    crs: str,
+    min_quality: int = 1,
+    nmea_date: str | None = None,
+    gopro_min_fix: int = 3,
+    gopro_max_precision: float = 500.0,
+) -> GnssData:
+    """Read and merge GNSS files of any supported kind, projected into ``crs``.
+
+    Parameters
+    ----------
+    paths
+        NMEA, GPX, CSV files or GoPro MP4s (the kind is recognised by content).
+    crs
+        ``EPSG:XXXX``, or ``auto`` for the UTM zone of the data.
+    min_quality
+        Minimum GGA fix quality of NMEA/GPX/CSV fixes.
+    nmea_date
+        UTC date for NMEA logs without RMC/ZDA dates.
+    gopro_min_fix, gopro_max_precision
+        Filters of GoPro GPS5 samples.
+
+    Returns
+    -------
+    GnssData
+        All fixes, sorted by time.  A GoPro file's sample times are its video
+        times plus one robust GPS-clock offset (see
+        :func:`~railsight.core.timesync.offset_from_gpsu`), not the jittery
+        per-packet GPSU.
+
+    Raises
+    ------
+    InputError, FormatError
+        A file is missing, malformed, holds no fix, or (GoPro) has no GPS5.
+    """
+    from railsight.io.gnss_csv import read_gnss_csv
+    from railsight.io.gpmf import read_gopro_gps
+    from railsight.io.gpx import read_gpx
+    from railsight.io.nmea import read_nmea
+
+    if not paths:
+        raise InputError("no GNSS input given", hint="give --gnss to 'railsight init' (NMEA, GPX, CSV or the GoPro MP4)")
+    cols: dict[str, list[FloatArray]] = {k: [] for k in ("utc", "lat", "lon", "h", "q", "src")}
+    sources: list[GnssSource] = []
+    projected_csv = crs if crs != "auto" else None
+    for k, path in enumerate(paths):
+        path = Path(path)
+        kind = detect_gnss_kind(path)
+        clock = None
+        if kind == "gopro":
+            gps = read_gopro_gps(path, min_fix=gopro_min_fix, max_precision=gopro_max_precision)
+            st = gps.stats
+            if len(gps) == 0:
+                raise InputError(
+                    f"{path}: GoPro GPS5 has no usable fix ({st.samples} samples, {st.dropped_fix} below fix "
+                    f"{gopro_min_fix}, {st.dropped_precision} imprecise)",
+                    hint="record with GPS on and a fix, or give an external GNSS log",
+                )
+            try:
+                clock = offset_from_gpsu(gps.video_time_s, gps.utc)
+            except ProcessingError as exc:
+                raise InputError(f"{path}: {exc.message}", hint="give an external GNSS log with --gnss") from None
+            utc = clock.offset_s + gps.video_time_s
+            lat, lon, h = gps.lat, gps.lon, gps.alt
+            q = np.asarray(gps.fix, float)
+            sources.append(GnssSource(path, kind, len(gps), st.samples, st.bad_packets, st.dropped, clock))
+        else:
+            if kind == "nmea":
+                fixes, rs = read_nmea(path, date=nmea_date, min_quality=min_quality)
+            elif kind == "gpx":
+                fixes, rs = read_gpx(path, min_quality=min_quality)
+            else:
+                fixes, rs = read_gnss_csv(path, crs=projected_csv, min_quality=min_quality)
+            if not fixes.date_known:
+                log.warning("%s: no date in the log; times are seconds of day (set ingest.nmea_date)", path)
+            utc, lat, lon, h, q = fixes.utc, fixes.lat, fixes.lon, fixes.h, np.asarray(fixes.quality, float)
+            sources.append(GnssSource(path, kind, len(fixes), rs.lines, rs.bad_checksum + rs.malformed, rs.dropped_quality))
+        cols["utc"].append(np.asarray(utc, float))
+        cols["lat"].append(np.asarray(lat, float))
+        cols["lon"].append(np.asarray(lon, float))
+        cols["h"].append(np.asarray(h, float))
+        cols["q"].append(q)
+        cols["src"].append(np.full(len(utc), k, dtype=float))
+    utc = np.concatenate(cols["utc"])
+    order = np.argsort(utc, kind="stable")
+    lat, lon, h = (np.concatenate(cols[c])[order] for c in ("lat", "lon", "h"))
+    auto = crs == "auto"
+    if auto:
+        crs = f"EPSG:{utm_epsg(lon, lat)}"
+    e, n, hh = _project(lon, lat, h, crs)
+    return GnssData(
+        crs=crs,
+        crs_auto=auto,
+        utc=utc[order],
+        lat=lat,
+        lon=lon,
+        e=e,
+        n=n,
+        h=hh,
+        quality=np.concatenate(cols["q"])[order].astype(np.int16),
+        source=np.concatenate(cols["src"])[order].astype(np.int64),
+        sources=sources,
+    )
+
+
+# ----------------------------------------------------------------------------- track
+
+
+@dataclass(frozen=True)
+class Track:
+    """The cleaned, smoothed antenna track on a relative clock ``t = utc - t_ref``."""
+
+    t_ref: float
+    fixes: TrackFixes  # all fixes after sorting/deduplication (relative times)
+    kept: NDArray[np.bool_]
+    smooth: SmoothTrack
+
+    @property
+    def kept_t(self) -> FloatArray:
+        """Times of the kept fixes."""
+        return self.fixes.t[self.kept]
+
+
+def build_track(gnss: GnssData, cfg: IngestSettings) -> Track:
+    """Reject outliers and smooth the merged fixes.
+
+    Raises
+    ------
+    InputError
+        Fewer than 5 usable fixes.
+    """
+    names = ", ".join(str(s.path) for s in gnss.sources)
+    t_ref = math.floor(float(gnss.utc[0])) if len(gnss) else 0.0
+    h = gnss.h.copy()
+    if np.isfinite(h).any():
+        good = np.isfinite(h)
+        h[~good] = np.interp(gnss.utc[~good], gnss.utc[good], h[good])
+    else:
+        h[:] = 0.0  # a 2-D log: heights unknown, positions stay usable
+    fixes = sort_and_dedupe(TrackFixes(gnss.utc - t_ref, gnss.e, gnss.n, h))
+    if len(fixes) < 5:
+        raise InputError(f"{names}: only {len(fixes)} usable GNSS fixes; at least 5 are needed", hint="check the log has a fix")
+    kept = reject_outliers(fixes, cfg.max_speed_mps, cfg.max_accel_mps2, cfg.gnss_noise_m)
+    if kept.sum() < 5:
+        raise InputError(f"{names}: only {int(kept.sum())} GNSS fixes survive the outlier test", hint="raise ingest.max_accel_mps2 or check the log")
+    used = fixes.subset(kept)
+    bandwidth = cfg.smoothing_s if cfg.smoothing_s is not None else fast_gcv_bandwidth(used)
+    log.info("track smoothing bandwidth %.3f s", bandwidth)
+    return Track(t_ref, fixes, kept, smooth_track(used, bandwidth_s=bandwidth))
+
+
+# ----------------------------------------------------------------------------- sync
+
+
+def _speed_sync(
+    scan: FrameScan, vt: FloatArray, vs: FloatArray, track: Track, cfg: IngestSettings, warnings: list[str]
+) -> ClockOffset:
+    """Offset (relative clock) by correlating image motion ``vs`` at times ``vt`` with the GNSS speed."""
+    t0, t1 = track.smooth.t0, track.smooth.t1
+    gt = np.arange(t0, t1, 0.05)
+    ve, vn, _ = track.smooth.velocity(gt)
+    gs = np.hypot(ve, vn)
+    search = None
+    if vt.size and vt[-1] > vt[0]:
+        slack = 0.2 * (vt[-1] - vt[0])
+        full = (t0 - vt[0] - slack, t1 - vt[-1] + slack)
+        created = scan.info.creation_time
+        if created is not None:
+            prior = created - track.t_ref
+            lo, hi = max(full[0], prior - cfg.sync_search_s), min(full[1], prior + cfg.sync_search_s)
+            if lo < hi:
+                search = (lo, hi)
+            else:
+                warnings.append(
+                    f"{scan.info.path}: creation_time {datetime.fromtimestamp(created, UTC):%Y-%m-%dT%H:%M:%SZ} "
+                    "is far from the GNSS log; searched the whole log instead"
+                )
+        if search is None:
+            search = full
+    step = None
+    if search is not None and vt.size > 1:
+        # Cap the lag count: the coarse grid only has to land beside the peak.
+        step = max(float(np.median(np.diff(vt))), (search[1] - search[0]) / 20_000)
+    try:
+        return offset_from_speed_correlation(vt, vs, gt, gs, search=search, step_s=step)
+    except ProcessingError as exc:
+        raise ProcessingError(
+            f"{scan.info.path}: cannot synchronise the video with GNSS: {exc.message}",
+            hint="set ingest.clock_offset_s (GNSS UTC POSIX seconds at video time 0) in railsight.yaml",
+        ) from None
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def _iso(utc: FloatArray) -> list[str]:
+    out = []
+    for u in utc:
+        if not math.isfinite(u):
+            out.append("")
+            continue
+        stamp = datetime.fromtimestamp(round(float(u), 6), UTC)
+        out.append(stamp.strftime("%Y-%m-%dT%H:%M:%S.%fZ"))
+    return out
+
+
+def _fmt(values: FloatArray, decimals: int) -> list[str]:
+    return ["" if not math.isfinite(v) else f"{v:.{decimals}f}" for v in values]
+
+
+FRAMES_COLUMNS = (
+    "frame", "video_time_s", "utc", "e", "n", "h", "heading_deg", "speed_mps", "clip", "gnss_ok", "stopped", "video",
+)
+
+
+@dataclass
+class _VideoResult:
+    path: Path
+    scan: FrameScan
+    clock: ClockOffset  # absolute: gnss POSIX time = video time + offset_s
+    pos: FramePositions
+    first_frame: int
+
+
+def _frames_csv(results: list[_VideoResult]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(FRAMES_COLUMNS)
+    for k, r in enumerate(results):
+        t = r.scan.times_s
+        utc = _iso(t + r.clock.offset_s)
+        cols = [
+            _fmt(t, 6), utc, _fmt(r.pos.e, 4), _fmt(r.pos.n, 4), _fmt(r.pos.h, 4),
+            _fmt(r.pos.heading_deg, 4), _fmt(r.pos.speed_mps, 4),
+        ]
+        for i in range(t.size):
+            w.writerow([
+                r.first_frame + i, *(c[i] for c in cols), int(r.pos.clip[i]),
+                "true" if r.pos.gnss_ok[i] else "false", "true" if r.pos.stopped[i] else "false", k,
+            ])
+    return buf.getvalue()
+
+
+def _write_gpkg(path: Path, gnss: GnssData, track: Track, results: list[_VideoResult]) -> None:
+    # Fixes in time order after dedupe: map the kept flag back by time.
+    kept_t = set(np.round(track.kept_t + track.t_ref, 6).tolist())
+    kept = np.array([round(float(u), 6) in kept_t for u in gnss.utc])
+    layers = [
+        point_layer("gnss_fixes", gnss.e, gnss.n, np.nan_to_num(gnss.h), {
+            "utc": np.array(_iso(gnss.utc)),
+            "source": np.array([gnss.sources[i].path.name for i in gnss.source]),
+            "quality": gnss.quality.astype(np.int64),
+            "kept": kept,
+        }),
+    ]
+    ts = np.arange(track.smooth.t0, track.smooth.t1, 0.1)
+    if ts.size >= 2:
+        ae, an, ah = track.smooth.position(ts)
+        layers.append(line_layer("antenna_track", [np.column_stack([ae, an, ah])], {"fixes_kept": [int(track.kept.sum())]}))
+    frames, vt, utc, hd, sp, clip, ok, stop, vid, ce, cn, ch = ([] for _ in range(12))
+    clip_lines: list[FloatArray] = []
+    clip_attr: dict[str, list[Any]] = {k: [] for k in ("clip", "stopped", "first_frame", "last_frame", "speed_mps", "length_m")}
+    for k, r in enumerate(results):
+        has = np.isfinite(r.pos.e)
+        idx = np.flatnonzero(has)
+        frames.append(r.first_frame + idx)
+        vt.append(r.scan.times_s[idx])
+        utc.extend(_iso(r.scan.times_s[idx] + r.clock.offset_s))
+        for dst, src in ((hd, r.pos.heading_deg), (sp, r.pos.speed_mps), (ce, r.pos.e), (cn, r.pos.n), (ch, r.pos.h)):
+            dst.append(src[idx])
+        clip.append(r.pos.clip[idx])
+        ok.append(r.pos.gnss_ok[idx])
+        stop.append(r.pos.stopped[idx])
+        vid.append(np.full(idx.size, k))
+        for c in np.unique(r.pos.clip[idx]):
+            sel = idx[r.pos.clip[idx] == c]
+            if sel.size < 2:
+                continue
+            xyz = np.column_stack([r.pos.e[sel], r.pos.n[sel], r.pos.h[sel]])
+            clip_lines.append(xyz)
+            clip_attr["clip"].append(int(c))
+            clip_attr["stopped"].append(bool(np.median(r.pos.stopped[sel]) > 0.5))
+            clip_attr["first_frame"].append(int(r.first_frame + sel[0]))
+            clip_attr["last_frame"].append(int(r.first_frame + sel[-1]))
+            clip_attr["speed_mps"].append(float(np.median(r.pos.speed_mps[sel])))
+            clip_attr["length_m"].append(float(np.sum(np.hypot(np.diff(xyz[:, 0]), np.diff(xyz[:, 1])))))
+    cat = np.concatenate
+    if frames and cat(frames).size:
+        layers.append(point_layer("camera_positions", cat(ce), cat(cn), cat(ch), {
+            "frame": cat(frames).astype(np.int64), "video_time_s": cat(vt), "utc": np.array(utc),
+            "heading_deg": cat(hd), "speed_mps": cat(sp), "clip": cat(clip).astype(np.int64),
+            "gnss_ok": cat(ok), "stopped": cat(stop), "video": cat(vid).astype(np.int64),
+        }))
+    if clip_lines:
+        layers.append(line_layer("clips", clip_lines, {k: np.array(v) for k, v in clip_attr.items()}))
+    write_gpkg(path, layers, gnss.crs)
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def _videos(project: Project, settings: Settings) -> list[Path]:
+    return [project.resolve(p) for p in settings.inputs.video]
+
+
+def _gnss_paths(project: Project, settings: Settings) -> list[Path]:
+    given = [project.resolve(p) for p in settings.inputs.gnss]
+    # No log given: a GoPro records its own GPS; try the videos' telemetry.
+    return given or _videos(project, settings)
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    seen: list[Path] = []
+    for p in [*_videos(project, settings), *_gnss_paths(project, settings)]:
+        if p not in seen:
+            seen.append(p)
+    return seen
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Ingest the project's video(s) and GNSS log(s) into ``ingest/``.
+
+    Raises
+    ------
+    InputError
+        Missing/empty/damaged video, GNSS file without a fix, GNSS that does
+        not cover any frame, a GoPro file without GPS5.
+    ProcessingError
+        The clocks cannot be synchronised (set ``ingest.clock_offset_s``).
+    """
+    cfg = settings.ingest
+    videos = _videos(project, settings)
+    if not videos:
+        raise InputError("no video in the project settings", hint="give --video or --campaign to 'railsight init'")
+    if cfg.clock_offset_s is not None and len(videos) > 1:
+        raise ParameterError(
+            "ingest.clock_offset_s is one offset but the project has several videos",
+            hint="leave it null to synchronise each video, or ingest one video per project",
+        )
+    warnings: list[str] = []
+    if not settings.inputs.gnss:
+        warnings.append("no GNSS log given; using the GoPro telemetry of the video(s)")
+    gnss = read_gnss(
+        _gnss_paths(project, settings), settings.project.crs, cfg.min_fix_quality, cfg.nmea_date,
+        cfg.gopro_min_fix, cfg.gopro_max_precision,
+    )
+    track = build_track(gnss, cfg)
+    arm = settings.inputs.lever_arm_m
+    lever = (arm.forward, arm.right, arm.up)
+
+    results: list[_VideoResult] = []
+    next_frame, next_clip = 0, 0
+    for path in videos:
+        from railsight.io.video_reader import probe_video
+
+        info = probe_video(path)
+        clock = gnss.gopro_clock(path)
+        if cfg.clock_offset_s is not None:
+            clock = ClockOffset(float(cfg.clock_offset_s), float(cfg.clock_offset_sigma_s), "manual")
+        need_motion = clock is None
+        progress.start(info.frame_count or None, f"decoding {path.name}")
+        meter = MotionMeter(cfg.motion_ground_fraction) if need_motion else None
+        scan = scan_video(
+            path,
+            gray_width=cfg.motion_width if need_motion else None,
+            gray_every=cfg.motion_sample_every,
+            progress=progress.advance,
+            on_gray=meter.add if meter is not None else None,
+            info=info,
+        )
+        warnings.extend(scan.warnings)
+        if clock is None:
+            assert meter is not None
+            vt, vs = meter.result()
+            rel = _speed_sync(scan, vt, vs, track, cfg, warnings)
+            clock = ClockOffset(rel.offset_s + track.t_ref, rel.sigma_s, rel.method, rel.correlation)
+        pos = frame_positions(
+            track.smooth, scan.times_s + (clock.offset_s - track.t_ref), track.kept_t, lever,
+            cfg.max_gap_s, cfg.stop_speed_mps, cfg.clip_speed_tolerance, cfg.min_clip_frames, next_clip,
+            cfg.heading_chord_m,
+        )
+        results.append(_VideoResult(path, scan, clock, pos, next_frame))
+        next_frame += len(scan)
+        if (pos.clip >= 0).any():
+            next_clip = int(pos.clip.max()) + 1
+        log.info("%s: %d frames, clock offset %.4f ± %.4f s (%s)", path, len(scan), clock.offset_s, clock.sigma_s, clock.method)
+
+    total = sum(len(r.scan) for r in results)
+    ok = sum(int(r.pos.gnss_ok.sum()) for r in results)
+    if ok == 0:
+        r = results[0]
+        v0 = float(r.scan.times_s[0] + r.clock.offset_s)
+        v1 = float(results[-1].scan.times_s[-1] + results[-1].clock.offset_s)
+        g0, g1 = float(gnss.utc[0]), float(gnss.utc[-1])
+        raise InputError(
+            f"the GNSS log(s) {', '.join(str(s.path) for s in gnss.sources)} do not cover the video "
+            f"(GNSS {_iso(np.array([g0]))[0]} to {_iso(np.array([g1]))[0]}, video {_iso(np.array([v0]))[0]} "
+            f"to {_iso(np.array([v1]))[0]})",
+            hint="give the log recorded during this video, or check ingest.clock_offset_s",
+        )
+    if ok < total:
+        warnings.append(f"GNSS covers {ok} of {total} frames; the others are flagged gnss_ok = false")
+
+    out_dir = project.stage_dir(STAGE.folder)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames_csv = write_text_atomic(out_dir / "frames.csv", _frames_csv(results))
+    gpkg = out_dir / "trajectory.gpkg"
+    _write_gpkg(gpkg, gnss, track, results)
+    rejected = int((~track.kept).sum())
+    report: dict[str, Any] = {
+        "crs": gnss.crs,
+        "crs_auto": gnss.crs_auto,
+        "videos": [
+            {
+                "path": str(r.path),
+                "frames": len(r.scan),
+                "first_frame": r.first_frame,
+                "declared_frames": r.scan.info.frame_count,
+                "truncated": r.scan.truncated,
+                "duration_s": float(r.scan.times_s[-1] - r.scan.times_s[0]),
+                "clock_offset_s": r.clock.offset_s,
+                "clock_sigma_s": r.clock.sigma_s,
+                "clock_method": r.clock.method,
+                "clock_correlation": r.clock.correlation if math.isfinite(r.clock.correlation) else None,
+                "start_utc": _iso(np.array([r.clock.offset_s + r.scan.times_s[0]]))[0],
+                "creation_time": _iso(np.array([r.scan.info.creation_time]))[0] if r.scan.info.creation_time else None,
+                "frames_gnss_ok": int(r.pos.gnss_ok.sum()),
+            }
+            for r in results
+        ],
+        "gnss": [
+            {
+                "path": str(s.path), "kind": s.kind, "fixes": s.fixes, "records": s.records,
+                "bad_records": s.bad, "dropped_quality": s.dropped_quality,
+            }
+            for s in gnss.sources
+        ],
+        "fixes_read": len(gnss),
+        "fixes_used": int(track.kept.sum()),
+        "fixes_rejected": rejected,
+        "frames": total,
+        "frames_gnss_ok": ok,
+        "coverage": ok / total,
+        "lever_arm_m": {"forward": arm.forward, "right": arm.right, "up": arm.up},
+    }
+    report_path = write_json_atomic(out_dir / "ingest.json", report)
+    first = results[0].clock
+    summary = {
+        "crs": gnss.crs,
+        "frames": total,
+        "frames_gnss_ok": ok,
+        "coverage": round(ok / total, 4),
+        "clock_offset_s": first.offset_s,
+        "clock_sigma_s": first.sigma_s,
+        "clock_method": first.method,
+        "fixes": len(gnss),
+        "fixes_rejected": rejected,
+    }
+    return StageResult(outputs=[frames_csv, gpkg, report_path], warnings=warnings, summary=summary)
+
+
+STAGE = Stage(
+    name="ingest",
+    folder="ingest",
+    section="ingest",
+    after=(),
+    inputs=_inputs,
+    run=run,
+)

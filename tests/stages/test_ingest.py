@@ -1,0 +1,271 @@
+"""The ingest stage on small synthetic inputs (and the real GoPro clip when present).
+
+The synthetic scene: a camera looking at a random texture that scrolls at a
+speed proportional to the train's (so image motion ∝ speed, as for the ground
+in front of a locomotive), the train running a straight line at a varying
+speed, and RTK GNSS of its antenna written as NMEA / GPX / CSV with a known
+clock offset.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from railsight.config import settings_for_inputs
+from railsight.errors import FormatError, InputError, RailsightError
+from railsight.io.gnss_csv import write_gnss_csv
+from railsight.io.gpkg import read_layer_names
+from railsight.io.gpx import write_gpx
+from railsight.io.nmea import write_nmea
+from railsight.pipeline import run_stage, stage_by_name
+from railsight.project import create_project
+from railsight.sim.gnss import GnssFixes, simulate_gnss
+from railsight.stages.ingest import detect_gnss_kind, read_gnss
+
+FPS = 30
+N_FRAMES = 240
+T0 = 1_700_000_000.0
+OFFSET = T0 + 3.217  # GNSS time of video time 0
+CRS = "EPSG:32636"
+E0, N0, H0 = 500_000.0, 3_500_000.0, 100.0
+HEADING = 60.0  # degrees from grid north
+PX_PER_M = 9.0
+LEVER = (8.0, 0.0, -1.5)
+
+
+def speed(t: np.ndarray) -> np.ndarray:
+    """Train speed (m/s) at video time t: varies, so the clocks can be matched."""
+    return 5.0 + 2.0 * np.sin(2 * np.pi * t / 5.0) + 0.8 * np.sin(2 * np.pi * t / 1.7)
+
+
+def distance(t: np.ndarray) -> np.ndarray:
+    """Distance travelled since video time 0 (the integral of :func:`speed`)."""
+    return (
+        5.0 * t
+        + 2.0 * 5.0 / (2 * np.pi) * (1 - np.cos(2 * np.pi * t / 5.0))
+        + 0.8 * 1.7 / (2 * np.pi) * (1 - np.cos(2 * np.pi * t / 1.7))
+    )
+
+
+def antenna(t_video: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    s = distance(np.asarray(t_video, float))
+    hd = np.radians(HEADING)
+    return E0 + s * np.sin(hd), N0 + s * np.cos(hd), H0 + 0.0 * s
+
+
+def camera_truth(t_video: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e, n, h = antenna(t_video)
+    hd = np.radians(HEADING)
+    return e + LEVER[0] * np.sin(hd), n + LEVER[0] * np.cos(hd), h + LEVER[2]
+
+
+def write_scroll_video(path: Path, n_frames: int = N_FRAMES, size: tuple[int, int] = (192, 144), faststart: bool = False) -> Path:
+    """A textured ground scrolling down the image by PX_PER_M × distance."""
+    w, h = size
+    rng = np.random.default_rng(3)
+    span = int(PX_PER_M * distance(np.array([n_frames / FPS]))[0]) + h + 10
+    tex = cv2.GaussianBlur((rng.random((span, w)) * 255).astype(np.uint8), (0, 0), 1.2)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX)
+    options = {"movflags": "faststart"} if faststart else {}
+    with av.open(str(path), "w", options=options) as c:
+        s = c.add_stream("libx264", rate=FPS, options={"crf": "18", "preset": "ultrafast"})
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        for i in range(n_frames):
+            y = PX_PER_M * distance(np.array([i / FPS]))[0]
+            y0 = int(np.floor(y))
+            frac = y - y0
+            # The scene moves towards the camera: rows come in from the top, sub-pixel shifted.
+            top = span - h - y0 - 2
+            a = tex[top : top + h].astype(np.float32)
+            b = tex[top - 1 : top - 1 + h].astype(np.float32)
+            img = ((1 - frac) * a + frac * b).astype(np.uint8)
+            frame = av.VideoFrame.from_ndarray(np.dstack([img] * 3), format="rgb24")
+            for p in s.encode(frame):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    return path
+
+
+def gnss_fixes(t_from: float = -5.0, t_to: float = N_FRAMES / FPS + 5.0, seed: int = 1) -> GnssFixes:
+    tt = np.arange(t_from, t_to, 0.01)
+    e, n, h = antenna(tt)
+    return simulate_gnss((tt + OFFSET, e, n, h), CRS, rate_hz=10.0, noise="rtk", seed=seed)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("ingest-scene")
+    fixes = gnss_fixes()
+    paths = {
+        "video": write_scroll_video(root / "video.mp4"),
+        "nmea": write_nmea(root / "gnss.nmea", fixes),
+        "gpx": write_gpx(root / "gnss.gpx", fixes),
+        "csv": write_gnss_csv(root / "gnss.csv", fixes),
+    }
+    return paths
+
+
+def make_project(root: Path, video: Path, gnss: list[Path], crs: str = CRS, **ingest: object) -> object:
+    settings = settings_for_inputs(video=[video], gnss=gnss, crs=crs)
+    if ingest:
+        settings = settings.model_copy(update={"ingest": settings.ingest.model_copy(update=ingest)})
+    project = create_project(root, settings)
+    return project, settings
+
+
+def ingest(project: object, settings: object) -> object:
+    return run_stage(stage_by_name("ingest"), project, settings, force=True)
+
+
+def read_frames(project: object) -> list[dict[str, str]]:
+    with open(project.root / "ingest" / "frames.csv", newline="") as fh:  # type: ignore[attr-defined]
+        return list(csv.DictReader(fh))
+
+
+def position_rms(rows: list[dict[str, str]]) -> float:
+    ok = [r for r in rows if r["gnss_ok"] == "true"]
+    t = np.array([float(r["video_time_s"]) for r in ok])
+    e, n, h = camera_truth(t)
+    de = np.array([float(r["e"]) for r in ok]) - e
+    dn = np.array([float(r["n"]) for r in ok]) - n
+    dh = np.array([float(r["h"]) for r in ok]) - h
+    return float(np.sqrt(np.mean(de * de + dn * dn + dh * dh)))
+
+
+def test_speed_correlation_sync_and_positions(scene: dict[str, Path], tmp_path: Path) -> None:
+    project, settings = make_project(tmp_path / "p", scene["video"], [scene["nmea"]])
+    report = ingest(project, settings)
+    assert report.outcome == "ran"
+    info = json.loads((project.root / "ingest" / "ingest.json").read_text())
+    video = info["videos"][0]
+    assert video["clock_method"] == "speed-correlation"
+    assert abs(video["clock_offset_s"] - OFFSET) < 1.0 / FPS
+    assert 0 < video["clock_sigma_s"] < 0.1
+    rows = read_frames(project)
+    assert len(rows) == N_FRAMES
+    assert list(rows[0]) [:10] == ["frame", "video_time_s", "utc", "e", "n", "h", "heading_deg", "speed_mps", "clip", "gnss_ok"]
+    assert all(r["gnss_ok"] == "true" for r in rows)
+    assert position_rms(rows) < 0.05
+    hd = np.array([float(r["heading_deg"]) for r in rows])
+    assert np.allclose(hd, HEADING, atol=1.0)
+    sp = np.array([float(r["speed_mps"]) for r in rows])
+    assert np.abs(sp - speed(np.arange(N_FRAMES) / FPS)).max() < 0.3
+    assert set(read_layer_names(project.root / "ingest" / "trajectory.gpkg")) >= {
+        "gnss_fixes", "antenna_track", "camera_positions", "clips",
+    }
+    assert info["crs"] == CRS and info["fixes_rejected"] == 0
+    assert project.manifest().get("ingest").summary["clock_method"] == "speed-correlation"
+
+
+def test_gpx_csv_and_nmea_agree(scene: dict[str, Path]) -> None:
+    kinds = {k: detect_gnss_kind(scene[k]) for k in ("nmea", "gpx", "csv", "video")}
+    assert kinds == {"nmea": "nmea", "gpx": "gpx", "csv": "csv", "video": "gopro"}
+    data = {k: read_gnss([scene[k]], "auto") for k in ("nmea", "gpx", "csv")}
+    assert {d.crs for d in data.values()} == {"EPSG:32636"}
+    assert all(d.crs_auto for d in data.values())
+    ref = data["nmea"]
+    for d in data.values():
+        assert len(d) == len(ref)
+        assert np.abs(d.utc - ref.utc).max() < 0.011  # NMEA keeps centiseconds
+        assert np.hypot(d.e - ref.e, d.n - ref.n).max() < 0.002
+
+
+def test_manual_offset_partial_coverage_and_outliers(scene: dict[str, Path], tmp_path: Path) -> None:
+    # GNSS covers only video times 0..4.5 s, with two gross outliers.
+    fixes = gnss_fixes(-2.0, 4.5, seed=5)
+    fixes.lat[20] += 1e-4  # ~11 m jump
+    fixes.lon[31] -= 2e-4
+    log = write_nmea(tmp_path / "part.nmea", fixes)
+    project, settings = make_project(tmp_path / "p", scene["video"], [log], crs="auto", clock_offset_s=OFFSET)
+    report = ingest(project, settings)
+    assert any("covers" in w for w in report.warnings)
+    rows = read_frames(project)
+    ok = np.array([r["gnss_ok"] == "true" for r in rows])
+    t = np.array([float(r["video_time_s"]) for r in rows])
+    assert ok[t < 4.4].all() and not ok[t > 4.6].any()
+    assert all(r["e"] == "" and r["clip"] == "-1" for r, o, tt in zip(rows, ok, t, strict=True) if tt > 4.6)
+    assert position_rms(rows) < 0.05
+    info = json.loads((project.root / "ingest" / "ingest.json").read_text())
+    assert info["videos"][0]["clock_method"] == "manual"
+    assert info["fixes_rejected"] >= 2
+    assert info["crs"] == "EPSG:32636" and info["crs_auto"]
+    assert 0.5 < info["coverage"] < 0.65
+
+
+def test_gnss_not_covering_video_is_a_clear_error(scene: dict[str, Path], tmp_path: Path) -> None:
+    fixes = gnss_fixes(100.0, 110.0)
+    log = write_nmea(tmp_path / "late.nmea", fixes)
+    project, settings = make_project(tmp_path / "p", scene["video"], [log], clock_offset_s=OFFSET)
+    with pytest.raises(InputError, match="do not cover the video") as exc:
+        ingest(project, settings)
+    assert "late.nmea" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_log_without_fix_is_a_clear_error(scene: dict[str, Path], tmp_path: Path) -> None:
+    fixes = gnss_fixes()
+    fixes.quality[:] = 0
+    log = write_nmea(tmp_path / "nofix.nmea", fixes)
+    project, settings = make_project(tmp_path / "p", scene["video"], [log])
+    with pytest.raises(FormatError, match="no usable GNSS fix") as exc:
+        ingest(project, settings)
+    assert "nofix.nmea" in str(exc.value)
+
+
+def test_video_without_telemetry_as_gnss_is_a_clear_error(scene: dict[str, Path], tmp_path: Path) -> None:
+    project, settings = make_project(tmp_path / "p", scene["video"], [scene["video"]])
+    with pytest.raises(InputError, match="no GoPro telemetry") as exc:
+        ingest(project, settings)
+    assert "video.mp4" in str(exc.value)
+
+
+def test_empty_video_is_a_clear_error(scene: dict[str, Path], tmp_path: Path) -> None:
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    project, settings = make_project(tmp_path / "p", empty, [scene["nmea"]])
+    with pytest.raises(InputError, match="empty.mp4"):
+        ingest(project, settings)
+
+
+def test_constant_speed_without_offset_asks_for_one(tmp_path: Path) -> None:
+    video = tmp_path / "still.mp4"
+    with av.open(str(video), "w") as c:
+        s = c.add_stream("libx264", rate=FPS)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for _ in range(60):
+            for p in s.encode(av.VideoFrame.from_ndarray(np.full((48, 64, 3), 90, np.uint8), format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    tt = np.arange(-5, 10, 0.01)
+    fixes = simulate_gnss((tt + OFFSET, E0 + 5 * tt, N0 + 0 * tt, H0 + 0 * tt), CRS, noise="rtk")
+    log = write_nmea(tmp_path / "const.nmea", fixes)
+    project, settings = make_project(tmp_path / "p", video, [log])
+    with pytest.raises(RailsightError, match="clock_offset_s"):
+        ingest(project, settings)
+
+
+def test_gopro_file_with_its_own_gps(shared_data: Path, tmp_path: Path) -> None:
+    clip = shared_data / "gopro" / "max-heromode.mp4"
+    if not clip.is_file():
+        pytest.skip(f"{clip} is absent")
+    project, settings = make_project(tmp_path / "p", clip, [clip], crs="auto")
+    report = ingest(project, settings)
+    assert report.outcome == "ran"
+    info = json.loads((project.root / "ingest" / "ingest.json").read_text())
+    video = info["videos"][0]
+    assert video["clock_method"] == "gpsu"
+    assert video["clock_sigma_s"] < 0.05
+    # The camera's clock (creation_time, local time) is hours off; GPS time is 2019-11-18 23:45 UTC.
+    assert video["start_utc"].startswith("2019-11-18T23:45:1")
+    assert info["crs"] == "EPSG:32611"  # California, UTM 11N
+    rows = read_frames(project)
+    assert len(rows) == video["declared_frames"] == info["frames"]
+    assert info["frames_gnss_ok"] >= len(rows) - 3

@@ -16,3 +16,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is absent (only the project's own machines have the real test data)")
     return SHARED_DATA.resolve()
+
+
+@pytest.fixture(scope="session")
+def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``test-small`` preset: 40 m straight at 20 km/h, half-resolution video (simulated once)."""
+    from railsight.sim.campaign import simulate_campaign
+    from railsight.sim.presets import campaign_spec
+
+    out = tmp_path_factory.mktemp("campaigns") / "small"
+    simulate_campaign(out, campaign_spec("test-small"))
+    return out

@@ -1,10 +1,7 @@
 """Ingest accuracy on a simulated campaign (``test-small``: RTK GNSS, straight line).
 
-Slow (the simulation renders the video, about a minute on 2 cores).  The
-``test-small`` run is at constant speed, where the video clock cannot be
-matched to GNSS by speed, so the clock offset is given from the truth and
-the positions are checked; automatic synchronisation is checked to fail with
-the clear message asking for ``ingest.clock_offset_s``.
+The simulated driver's speed keeping varies by a few per cent, which is what
+lets ingest match the video clock to GNSS time by speed.
 """
 
 from __future__ import annotations
@@ -21,18 +18,10 @@ from railsight.errors import ProcessingError
 from railsight.io.campaign import read_campaign
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import create_project
+from railsight.sim.campaign import simulate_campaign
+from railsight.sim.presets import campaign_spec
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    sim = pytest.importorskip("railsight.sim.campaign")
-    from railsight.sim.presets import campaign_spec
-
-    out = tmp_path_factory.mktemp("sim") / "campaign"
-    sim.simulate_campaign(out, campaign_spec("test-small"), None, overwrite=True)
-    return out
 
 
 def _project(root: Path, campaign: Path, **ingest: object):  # type: ignore[no-untyped-def]
@@ -42,13 +31,20 @@ def _project(root: Path, campaign: Path, **ingest: object):  # type: ignore[no-u
     return create_project(root, settings), settings
 
 
-def test_positions_within_5_cm_of_truth(campaign: Path, tmp_path: Path) -> None:
-    world = json.loads((campaign / "truth" / "world.json").read_text())
-    project, settings = _project(tmp_path / "p", campaign, clock_offset_s=world["clock_offset_s"])
+def test_clock_offset_and_positions_against_truth(small_campaign: Path, tmp_path: Path) -> None:
+    world = json.loads((small_campaign / "truth" / "world.json").read_text())
+    project, settings = _project(tmp_path / "p", small_campaign)
     run_stage(stage_by_name("ingest"), project, settings, force=True)
+    report = json.loads((project.root / "ingest" / "ingest.json").read_text())
+    sync = report["videos"][0]
+    assert sync["clock_method"] == "speed-correlation"
+    offset = sync["clock_offset_s"]
+    fps = world["spec"]["fps"]
+    assert abs(offset - world["clock_offset_s"]) < 1.0 / fps
+    assert 0 < sync["clock_sigma_s"] < 1.0 / fps
     with open(project.root / "ingest" / "frames.csv", newline="") as fh:
         frames = list(csv.DictReader(fh))
-    with open(campaign / "truth" / "poses.csv", newline="") as fh:
+    with open(small_campaign / "truth" / "poses.csv", newline="") as fh:
         truth = {int(r["frame"]): r for r in csv.DictReader(fh)}
     assert len(frames) == len(truth)
     assert all(r["gnss_ok"] == "true" for r in frames)
@@ -56,7 +52,9 @@ def test_positions_within_5_cm_of_truth(campaign: Path, tmp_path: Path) -> None:
     assert np.sqrt((d * d).sum(axis=1).mean()) < 0.05
 
 
-def test_constant_speed_sync_asks_for_the_offset(campaign: Path, tmp_path: Path) -> None:
-    project, settings = _project(tmp_path / "p", campaign)
+def test_constant_speed_sync_asks_for_the_offset(tmp_path: Path) -> None:
+    spec = campaign_spec("test-small", length_m=6.0, image_scale=0.25, calibration_views=6, speed_variation=0.0)
+    simulate_campaign(tmp_path / "c", spec)
+    project, settings = _project(tmp_path / "p", tmp_path / "c")
     with pytest.raises(ProcessingError, match="clock_offset_s"):
         run_stage(stage_by_name("ingest"), project, settings, force=True)

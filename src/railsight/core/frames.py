@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -37,10 +38,23 @@ def utm_epsg(lon: FloatArray, lat: FloatArray) -> int:
     return (32600 if la >= 0 else 32700) + zone
 
 
-def ground_mask(height: int, width: int, ground_fraction: float) -> NDArray[np.uint8]:
-    """Mask (255 inside) of the lower ``ground_fraction`` of an image, where the track bed is."""
+def ground_mask(
+    height: int, width: int, ground_fraction: float, image: NDArray[np.uint8] | None = None
+) -> NDArray[np.uint8]:
+    """Mask (255 inside) of the lower ``ground_fraction`` of an image, where the track bed is.
+
+    With ``image``, pixels that are black there (a lens's field stop, or the
+    vignetted ring outside the calibrated field) are left out, with a margin:
+    the edge of a static black ring makes strong corners that never move and
+    would drag the median motion to zero.
+    """
     mask = np.zeros((height, width), dtype=np.uint8)
     mask[int(round(height * (1.0 - ground_fraction))) :, :] = 255
+    if image is not None:
+        lit = (image > 12).astype(np.uint8)
+        margin = max(3, width // 60)
+        lit = cv2.erode(lit, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
+        mask[lit == 0] = 0
     return mask
 
 
@@ -71,7 +85,7 @@ def visual_speed(
     if len(idx) < 2:
         return np.zeros(0), np.zeros(0)
     h, w = grays[idx[0]].shape[:2]
-    mask = ground_mask(h, w, ground_fraction)
+    mask = ground_mask(h, w, ground_fraction, grays[idx[0]])
     t_out = np.empty(len(idx) - 1)
     v_out = np.empty(len(idx) - 1)
     for k, (a, b) in enumerate(zip(idx[:-1], idx[1:], strict=True)):
@@ -110,7 +124,7 @@ class MotionMeter:
     def add(self, index: int, time_s: float, gray: NDArray[np.uint8]) -> None:
         """Take the next sampled frame (``index`` unused; the signature fits ``scan_video``'s ``on_gray``)."""
         if self._mask is None:
-            self._mask = ground_mask(gray.shape[0], gray.shape[1], self._fraction)
+            self._mask = ground_mask(gray.shape[0], gray.shape[1], self._fraction, gray)
         if self._prev is not None:
             t0, g0 = self._prev
             if self._pool is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,7 +35,7 @@ from railsight.sim.chessboard import BoardSpec, render_chessboards
 from railsight.sim.gnss import simulate_gnss
 from railsight.sim.motion import Motion, MotionSpec
 from railsight.sim.presets import CampaignSpec
-from railsight.sim.render import RenderSettings, Renderer
+from railsight.sim.render import RenderSettings, render_sequence
 from railsight.sim.survey import simulate_gcp_survey, simulate_rail_survey
 from railsight.sim.world import GaugeDefect, World, WorldSpec
 
@@ -233,23 +234,27 @@ def _write_video(
     camera_clock_utc0: float,
     progress: Progress,
 ) -> None:
-    renderer = Renderer(world, camera, RenderSettings(exposure_s=spec.exposure_s, seed=spec.seed))
+    settings = RenderSettings(exposure_s=spec.exposure_s, seed=spec.seed)
     progress.start(len(trajectory), "rendering video")
+    # One rendering process per core pays off once start-up is amortised.
+    workers = min(2, os.cpu_count() or 1) if len(trajectory) >= 90 else 1
+    rendered = render_sequence(
+        world,
+        zip(trajectory.center, trajectory.rotation, strict=True),
+        camera,
+        settings,
+        times=trajectory.time_s,
+        pose_fn=motion.pose_at,
+        workers=workers,
+    )
 
     def frames() -> Any:
-        for i in range(len(trajectory)):
-            frame = renderer.render(
-                trajectory.center[i],
-                trajectory.rotation[i],
-                frame_index=i,
-                pose_fn=motion.pose_at,
-                time_s=float(trajectory.time_s[i]),
-            )
+        for frame in rendered:
             progress.advance(1)
             yield frame
 
     created = datetime.fromtimestamp(math.floor(camera_clock_utc0), tz=timezone.utc)
-    write_video(tmp / "video.mp4", frames(), fps=spec.fps)  # TODO creation_time
+    write_video(tmp / "video.mp4", frames(), fps=spec.fps, creation_time=created)
 
 
 def _write_gnss(tmp: Path, motion: Motion, spec: CampaignSpec, utc0: float) -> int:

@@ -204,6 +204,30 @@ def ingest(
     _print_reports([report])
 
 
+@app.command()
+def keyframes(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    overlap: Annotated[
+        Optional[float],
+        typer.Option("--overlap", help="Overlap wanted between consecutive key frames, in (0.5, 0.99); overrides keyframes.overlap for this run (the file is not changed)."),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Select the fewest key frames that overlap by the target (feature-matched homography), undistorted, with masks."""
+    if overlap is None:
+        _run_one_stage("keyframes", project, force)
+        return
+    from railsight.pipeline import run_stage, stage_by_name
+    from railsight.project import open_project
+    from railsight.stages.keyframes import with_overlap
+
+    proj = open_project(project)
+    settings = with_overlap(proj.settings(), overlap)
+    with _progress_bar() as bar:
+        report = run_stage(stage_by_name("keyframes"), proj, settings, RichStageProgress(bar, "keyframes"), force=force)
+    _print_reports([report])
+
+
 def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
     from railsight.pipeline import run_stage, stage_by_name
     from railsight.project import open_project

@@ -146,6 +146,32 @@ class IngestSettings(_Section):
     )
 
 
+class KeyframesSettings(_Section):
+    """Key-frame selection by feature-matched homography overlap (paper section 2.1)."""
+
+    overlap: float = Field(
+        0.90, gt=0.5, lt=0.99, description="overlap wanted between consecutive key frames (0.5..0.99; the paper tried 0.85, 0.90, 0.95)"
+    )
+    feature: Literal["sift", "orb"] = Field("orb", description="feature detector/descriptor: orb (fast) or sift")
+    match_width: int = Field(480, ge=160, le=1920, description="width of the downscaled gray frames used for matching (px)")
+    max_features: int = Field(1500, ge=100, description="most feature points per frame")
+    ratio: float = Field(0.8, gt=0, lt=1, description="Lowe's ratio test for a match")
+    ransac_px: float = Field(1.5, gt=0, description="RANSAC inlier threshold of the homography, at match_width (px)")
+    min_inliers: int = Field(25, ge=8, description="fewest homography inliers for two frames to count as matched")
+    sky_fraction: float = Field(
+        0.30, ge=0, lt=1, description="top fraction of the (undistorted) image that is sky: masked for reconstruction"
+    )
+    ground_top: float = Field(
+        0.36, ge=0, lt=1, description="overlap is measured on the ground below this fraction of the height (the plane a homography describes)"
+    )
+    hood_fraction: float = Field(0.0, ge=0, lt=0.5, description="bottom fraction of the image showing the locomotive hood (masked)")
+    black_level: int = Field(12, ge=0, le=128, description="gray level at or below which a pixel in every sample frame is outside the picture")
+    mask_sample_frames: int = Field(15, ge=1, description="frames at the start of each video whose brightest pixels define the picture area")
+    initial_step: int = Field(3, ge=1, description="first guess of the key-frame spacing (frames) when nothing predicts it")
+    max_gap_s: float = Field(10.0, gt=0, description="a key frame at least this often (s), even when the train stands still")
+    jpeg_quality: int = Field(95, ge=50, le=100, description="JPEG quality of the written key frames")
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
@@ -153,6 +179,7 @@ class Settings(_Section):
     inputs: Inputs = Field(default_factory=Inputs)
     calibrate: CalibrateSettings = Field(default_factory=CalibrateSettings)
     ingest: IngestSettings = Field(default_factory=IngestSettings)
+    keyframes: KeyframesSettings = Field(default_factory=KeyframesSettings)
 
     def section_hash(self, name: str) -> str:
         """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.

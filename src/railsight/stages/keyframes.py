@@ -1,0 +1,617 @@
+"""The ``keyframes`` stage: the fewest frames that still overlap by the target (paper section 2.1).
+
+Reads ``inputs.video``, the lens (``calibration/camera.json`` from the
+calibrate stage, else ``inputs.camera``; without one the raw frames are used,
+with a warning) and ``ingest/frames.csv`` when ingest ran (positions, and the
+speed that predicts the next key frame).  Writes into ``keyframes/``:
+
+``keyframes.csv``
+    ``frame, video_time_s, image, e, n, h, overlap, inliers`` (DESIGN.md);
+    ``overlap`` is the share of the previous key frame's ground region that
+    this one covers (empty for the first key frame and after a gap); ``e, n,
+    h`` come from frames.csv (empty without it).
+``images/000123.jpg``
+    The key frames, undistorted, at full resolution (pixels outside the valid
+    field black).
+``masks/000123.jpg.png``
+    The reconstruction mask of each image (255 = use: inside the picture,
+    below the sky line, above the hood), named as COLMAP expects
+    (``<image name>.png`` in a mask folder).
+``keyframes.json``
+    Settings used, the pinhole camera of the undistorted images, counts, the
+    stretches without overlap, and timings.
+
+How: each video is decoded once, sequentially (PyAV, FFmpeg threads); only
+frames the search asks for are converted (the luma plane, area-downscaled to
+``match_width``, then undistorted with precomputed maps) and only key frames
+are converted at full size.  The search (:mod:`railsight.core.keyframe_selection`)
+predicts the next key frame from the speed in frames.csv (same distance as the
+last spacing) or the last spacing in frames, brackets and bisects, so a few
+overlap measurements (:mod:`railsight.core.overlap`) per key frame suffice.
+Decoded frames are held only between the current key frame and the search
+front.
+
+The overlap target: ``keyframes.overlap`` in ``railsight.yaml``;
+``railsight keyframes PROJECT --overlap 0.85`` overrides it for one run
+without editing the file (the manifest records the setting used, so a later
+``railsight run`` with the file's value reruns the stage).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import KeyframesSettings, Settings
+from railsight.core import overlap as ov
+from railsight.core.calibration import UndistortionMaps, undistortion_maps
+from railsight.core.keyframe_selection import Gap, KeyFrame, Measurement, select_keyframes
+from railsight.errors import InputError, ParameterError
+from railsight.io.atomic import atomic_dir
+from railsight.io.camera_json import read_camera_json
+from railsight.pipeline import Progress, Stage, StageResult
+from railsight.project import Project
+
+log = logging.getLogger(__name__)
+
+__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "camera_path", "run", "with_overlap"]
+
+KEYFRAMES_COLUMNS = ("frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers")
+MIN_FRAMES = 2
+
+
+def with_overlap(settings: Settings, overlap: float) -> Settings:
+    """``settings`` with ``keyframes.overlap`` replaced (validated; the file is not touched).
+
+    Raises
+    ------
+    ParameterError
+        If ``overlap`` is not inside (0.5, 0.99).
+    """
+    if not (isinstance(overlap, (int, float)) and math.isfinite(overlap) and 0.5 < overlap < 0.99):
+        raise ParameterError(
+            f"--overlap {overlap}: must lie between 0.5 and 0.99 (exclusive)",
+            hint="the paper studied 0.85, 0.90 and 0.95",
+        )
+    section = KeyframesSettings.model_validate({**settings.keyframes.model_dump(), "overlap": float(overlap)})
+    return settings.model_copy(update={"keyframes": section})
+
+
+def camera_path(project: Project, settings: Settings) -> Path | None:
+    """The lens to undistort with: the calibrate stage's, else ``inputs.camera``, else None."""
+    calibrated = project.stage_dir("calibration") / "camera.json"
+    if calibrated.is_file():
+        return calibrated
+    if settings.inputs.camera:
+        return project.resolve(settings.inputs.camera)
+    return None
+
+
+# --------------------------------------------------------------------------- frames.csv
+
+
+@dataclass
+class _FrameTable:
+    """What ingest/frames.csv says about the frames (global frame numbers)."""
+
+    time_s: dict[int, float]
+    enh: dict[int, tuple[str, str, str]]
+    speed: dict[int, float]
+    video: dict[int, int]
+
+
+def _read_frames_csv(path: Path) -> _FrameTable | None:
+    if not path.is_file():
+        return None
+    table = _FrameTable({}, {}, {}, {})
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames is None or "frame" not in reader.fieldnames:
+            raise InputError(f"{path}: has no 'frame' column", hint="rerun 'railsight ingest'")
+        for row in reader:
+            try:
+                f = int(row["frame"])
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: bad frame number {row.get('frame')!r}", hint="rerun 'railsight ingest'") from None
+            if row.get("video_time_s"):
+                table.time_s[f] = float(row["video_time_s"])
+            table.enh[f] = (row.get("e") or "", row.get("n") or "", row.get("h") or "")
+            sp = row.get("speed_mps")
+            if sp:
+                try:
+                    v = float(sp)
+                    if math.isfinite(v):
+                        table.speed[f] = v
+                except ValueError:
+                    pass
+            if row.get("video"):
+                table.video[f] = int(row["video"])
+    return table
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+class _FrameSource:
+    """Sequential decoding of one video with a window of held frames.
+
+    Frames ``[released, decoded)`` are held as PyAV frames (no conversion);
+    :meth:`get` decodes forward to a frame, :meth:`release` forgets the
+    frames below one.  Asking for a released frame is a bug.
+    """
+
+    def __init__(self, path: Path) -> None:
+        import av
+
+        if not path.is_file():
+            raise InputError(f"{path}: no such video file", hint="check inputs.video in railsight.yaml")
+        try:
+            self._container = av.open(str(path), metadata_errors="replace")
+        except (av.FFmpegError, OSError, ValueError) as exc:
+            raise InputError(f"{path}: cannot open the video ({exc.__class__.__name__})", hint="check the file plays") from None
+        if not self._container.streams.video:
+            self._container.close()
+            raise InputError(f"{path}: has no video stream", hint="give the camera's MP4 file")
+        self.path = path
+        stream = self._container.streams.video[0]
+        stream.thread_type = "AUTO"
+        self.width = int(stream.codec_context.width)
+        self.height = int(stream.codec_context.height)
+        self.frame_count = int(stream.frames or 0)
+        self._iter = self._container.decode(stream)
+        self._held: dict[int, Any] = {}
+        self.times: list[float] = []
+        self._start: float | None = None
+        self.ended = False
+        self.error: str | None = None
+        self.released = 0
+
+    def _decode_one(self) -> bool:
+        import av
+
+        if self.ended:
+            return False
+        try:
+            frame = next(self._iter)
+        except StopIteration:
+            self.ended = True
+            return False
+        except (av.FFmpegError, EOFError, OSError) as exc:
+            self.ended = True
+            self.error = f"{self.path}: decoding stopped after {len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
+            return False
+        ts = float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time or 0.0)
+        if self._start is None:
+            self._start = ts
+        index = len(self.times)
+        self.times.append(ts - self._start)
+        if index >= self.released:
+            self._held[index] = frame
+        return True
+
+    def get(self, index: int) -> Any | None:
+        """The PyAV frame ``index`` (None past the end)."""
+        if index < self.released:
+            raise RuntimeError(f"frame {index} was released")
+        while len(self.times) <= index:
+            if not self._decode_one():
+                return None
+        return self._held[index]
+
+    def release(self, below: int) -> None:
+        """Forget frames below ``below``."""
+        for i in range(self.released, min(below, len(self.times))):
+            self._held.pop(i, None)
+        self.released = max(self.released, below)
+
+    def drain(self) -> None:
+        """Decode to the end (for the frame count and times) without holding anything."""
+        self.release(1 << 62)
+        while self._decode_one():
+            pass
+
+    def close(self) -> None:
+        self._held.clear()
+        self._container.close()
+
+
+def _luma(frame: Any) -> NDArray[np.uint8]:
+    """The full-size gray (luma) image of a PyAV frame, without a colour conversion where possible."""
+    if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"):
+        plane = frame.planes[0]
+        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
+    return frame.to_ndarray(format="gray")
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+@dataclass(eq=False)
+class _Geometry:
+    """Undistortion of one video at match and full size, and the masks."""
+
+    small_size: tuple[int, int]
+    small_maps: UndistortionMaps | None
+    full_maps: UndistortionMaps | None
+    masks: ov.RegionMasks  # at match size, undistorted
+    full_image_mask: NDArray[np.bool_]  # full size, undistorted
+    matrix: NDArray[np.float64]  # pinhole K of the undistorted full-size images
+
+
+def _small_size(width: int, height: int, match_width: int) -> tuple[int, int]:
+    w = min(match_width, width)
+    h = max(16, int(round(height * w / width)))
+    return w, h
+
+
+def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings, samples: list[NDArray[np.uint8]]) -> _Geometry:
+    sw, sh = _small_size(width, height, cfg.match_width)
+    lit = ov.content_mask(samples, threshold=cfg.black_level, erode_px=1)  # small, distorted
+    if camera is not None:
+        if (camera.width, camera.height) != (width, height):
+            factor = width / camera.width
+            if abs(height - camera.height * factor) > 1.5:
+                raise InputError(
+                    f"camera.json is for {camera.width}x{camera.height} frames but the video is {width}x{height}",
+                    hint="calibrate with photos of the same mode, or give the matching camera.json",
+                )
+            camera = camera.scaled(factor)
+        full = undistortion_maps(camera)
+        factor = sw / width
+        k_small = full.matrix.copy()
+        k_small[0, :] *= factor
+        k_small[1, :] *= sh / height
+        k_small[0, 2] = (full.matrix[0, 2] + 0.5) * factor - 0.5
+        k_small[1, 2] = (full.matrix[1, 2] + 0.5) * (sh / height) - 0.5
+        # Maps from the undistorted small image to the distorted small image.
+        scaled = _scaled_lens(camera, sw / width, sh / height)
+        small = undistortion_maps(scaled, new_matrix=k_small, size=(sw, sh))
+        valid_small = cv2.remap(lit.astype(np.uint8), small.map_x, small.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
+        valid_small &= small.valid
+        lit_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
+        valid_full = cv2.remap(lit_full, full.map_x, full.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool) & full.valid
+        matrix = full.matrix
+    else:
+        small = full = None
+        valid_small = lit
+        valid_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
+        matrix = np.array([[float(max(width, height)), 0, (width - 1) / 2], [0, float(max(width, height)), (height - 1) / 2], [0, 0, 1]])
+    # Shrink the valid image a little more at match size: its edge must not make features.
+    kernel = np.ones((5, 5), np.uint8)
+    valid_small = cv2.erode(valid_small.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    if valid_small.mean() < 0.05:
+        raise InputError(
+            "the first frames of the video are (nearly) black: no picture area could be found",
+            hint="trim the video's dark start, or lower keyframes.black_level",
+        )
+    target, offset = valid_small, (0, 0)
+    if camera is not None:
+        # The candidate's picture on a canvas around the undistorted image: the
+        # distorted frame sees past the undistorted rectangle.
+        mx, my = sw // 2, sh // 2
+        k_canvas = k_small.copy()
+        k_canvas[0, 2] += mx
+        k_canvas[1, 2] += my
+        canvas = undistortion_maps(scaled, new_matrix=k_canvas, size=(sw + 2 * mx, sh + 2 * my))
+        target = cv2.remap(lit.astype(np.uint8), canvas.map_x, canvas.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
+        target &= canvas.valid
+        target = cv2.erode(target.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        offset = (mx, my)
+    masks = ov.region_masks(valid_small, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction, target, offset)
+    full_masks = ov.region_masks(valid_full, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
+    return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix)
+
+
+def _scaled_lens(camera: Any, fx_scale: float, fy_scale: float) -> Any:
+    from dataclasses import replace
+
+    return replace(
+        camera,
+        width=int(round(camera.width * fx_scale)),
+        height=int(round(camera.height * fy_scale)),
+        fx=camera.fx * fx_scale,
+        fy=camera.fy * fy_scale,
+        cx=(camera.cx + 0.5) * fx_scale - 0.5,
+        cy=(camera.cy + 0.5) * fy_scale - 0.5,
+    )
+
+
+# --------------------------------------------------------------------------- one video
+
+
+@dataclass
+class _VideoSelection:
+    keyframes: list[KeyFrame]
+    gaps: list[Gap]
+    times: list[float]
+    measurements: int
+    warnings: list[str]
+
+
+def _select_in_video(
+    source: _FrameSource,
+    first_frame: int,
+    geometry_for: Any,
+    cfg: KeyframesSettings,
+    table: _FrameTable | None,
+    write_key: Any,
+    progress: Progress,
+) -> _VideoSelection:
+    warnings: list[str] = []
+    samples = []
+    for i in range(cfg.mask_sample_frames):
+        fr = source.get(i)
+        if fr is None:
+            break
+        samples.append(cv2.resize(_luma(fr), _small_size(source.width, source.height, cfg.match_width), interpolation=cv2.INTER_AREA))
+    if len(samples) < MIN_FRAMES:
+        raise InputError(
+            f"{source.path}: too short ({len(samples)} frame{'s' if len(samples) != 1 else ''}); key frames need at least {MIN_FRAMES}",
+            hint="give a longer video",
+        )
+    geo: _Geometry = geometry_for(source.width, source.height, samples)
+    detector = ov.make_detector(cfg.feature, cfg.max_features)
+    region = geo.masks.region
+    feats: dict[int, ov.Features] = {}
+
+    def features(i: int) -> ov.Features | None:
+        if i in feats:
+            return feats[i]
+        fr = source.get(i)
+        if fr is None:
+            return None
+        small = cv2.resize(_luma(fr), geo.small_size, interpolation=cv2.INTER_AREA)
+        if geo.small_maps is not None:
+            small = cv2.remap(small, geo.small_maps.map_x, geo.small_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
+        f = ov.detect_features(small, region, detector, cfg.feature)
+        feats[i] = f
+        return f
+
+    def usable(i: int) -> bool | None:
+        f = features(i)
+        return None if f is None else len(f) >= cfg.min_inliers
+
+    def measure(k: int, c: int) -> Measurement | None:
+        fc = features(c)
+        if fc is None:
+            return None
+        fk = features(k)
+        assert fk is not None
+        if len(fc) < cfg.min_inliers:
+            return Measurement(None, 0, usable=False)
+        r = ov.overlap(fk, fc, geo.masks, cfg.ratio, cfg.ransac_px, cfg.min_inliers)
+        return Measurement(r.overlap, r.inliers)
+
+    fps_guess = (len(samples) - 1) / max(1e-6, source.times[len(samples) - 1] - source.times[0]) if len(samples) > 1 else 30.0
+    max_step = max(2, int(round(cfg.max_gap_s * fps_guess)))
+
+    def predict(key: int, prev: int | None) -> int:
+        if prev is None:
+            return cfg.initial_step
+        gap = key - prev
+        if table is not None and table.speed:
+            # The same distance as the last spacing, at the speed now.
+            dist = sum(table.speed.get(first_frame + f, math.nan) for f in range(prev, key)) / max(fps_guess, 1e-6)
+            v = table.speed.get(first_frame + key, math.nan)
+            if math.isfinite(dist) and math.isfinite(v) and v > 0.05 and dist > 0:
+                return max(1, int(round(dist / (v / fps_guess))))
+        return max(1, gap)
+
+    done = [0]
+    current_key = [0]
+
+    def release(f: int) -> None:
+        source.release(f)
+        for i in [i for i in feats if i < f and i != current_key[0]]:
+            del feats[i]
+        if f > done[0]:
+            progress.advance(f - done[0])
+            done[0] = f
+
+    def on_key(kf: KeyFrame) -> None:
+        current_key[0] = kf.frame
+        fr = source.get(kf.frame)
+        assert fr is not None
+        write_key(kf.frame, fr, geo)
+
+    sel = select_keyframes(measure, cfg.overlap, predict, usable, first=0, max_step=max_step, release=release, on_key=on_key)
+    source.drain()
+    if source.error:
+        warnings.append(source.error)
+    progress.advance(max(0, len(source.times) - done[0]))
+    return _VideoSelection(sel.keyframes, sel.gaps, list(source.times), sel.measurements, warnings)
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def _videos(project: Project, settings: Settings) -> list[Path]:
+    return [project.resolve(p) for p in settings.inputs.video]
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    # The earlier stages' outputs are read when present (a plain video has
+    # neither), so they are fingerprinted as inputs rather than required.
+    paths = _videos(project, settings)
+    paths.append(project.stage_dir("calibration") / "camera.json")
+    if settings.inputs.camera:
+        paths.append(project.resolve(settings.inputs.camera))
+    paths.append(project.stage_dir("ingest") / "frames.csv")
+    return paths
+
+
+def _fmt(value: float | None, digits: int) -> str:
+    return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Select the key frames of the project's video(s) and write ``keyframes/``.
+
+    Raises
+    ------
+    InputError
+        No video, a video too short, unreadable, or black from its start.
+    ParameterError
+        An overlap target outside (0.5, 0.99).
+    """
+    cfg = settings.keyframes
+    if not 0.5 < cfg.overlap < 0.99:
+        raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
+    videos = _videos(project, settings)
+    if not videos:
+        raise InputError("no video in the project settings", hint="give --video or --campaign to 'railsight init'")
+    warnings: list[str] = []
+    cam_file = camera_path(project, settings)
+    camera = None
+    if cam_file is not None:
+        if not cam_file.is_file():
+            raise InputError(f"{cam_file}: no such camera.json", hint="check inputs.camera, or run 'railsight calibrate'")
+        camera = read_camera_json(cam_file).camera
+    else:
+        warnings.append("no camera calibration (calibration/camera.json or inputs.camera): key frames are the raw, distorted frames")
+    table = _read_frames_csv(project.stage_dir("ingest") / "frames.csv")
+    if table is None:
+        warnings.append("no ingest/frames.csv: key frames have no positions, and spacing is predicted from the frames alone")
+
+    started = time.time()
+    out_dir = project.stage_dir(STAGE.folder)
+    rows: list[list[str]] = []
+    gaps_out: list[dict[str, Any]] = []
+    measurements = 0
+    total_frames = 0
+    geometries: dict[tuple[int, int], _Geometry] = {}
+    matrix: NDArray[np.float64] | None = None
+    image_size: tuple[int, int] | None = None
+    with atomic_dir(out_dir) as tmp, ThreadPoolExecutor(max_workers=1) as pool:
+        (tmp / "images").mkdir()
+        (tmp / "masks").mkdir()
+        pending: list[Future[None]] = []
+        mask_png: dict[int, bytes] = {}
+        first_frame = 0
+        for vi, path in enumerate(videos):
+
+            def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
+                g = _build_geometry(camera, w, h, cfg, samples)
+                geometries[(w, h)] = g
+                return g
+
+            def write_key(local: int, frame: Any, geo: _Geometry, first: int = first_frame) -> None:
+                name = f"{first + local:06d}.jpg"
+                bgr = frame.to_ndarray(format="bgr24")
+                key = id(geo)
+                if key not in mask_png:
+                    ok, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
+                    mask_png[key] = buf.tobytes()
+                png = mask_png[key]
+
+                def work() -> None:
+                    img = bgr
+                    if geo.full_maps is not None:
+                        img = cv2.remap(bgr, geo.full_maps.map_x, geo.full_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
+                        img[~geo.full_maps.valid] = 0
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+                    (tmp / "images" / name).write_bytes(buf.tobytes())
+                    (tmp / "masks" / f"{name}.png").write_bytes(png)
+
+                pending.append(pool.submit(work))
+
+            source = _FrameSource(path)
+            progress.start(float(max(source.frame_count, 1)), f"key frames of {path.name}")
+            try:
+                res = _select_in_video(source, first_frame, geometry_for, cfg, table, write_key, progress)
+            finally:
+                source.close()
+            for fut in pending:
+                fut.result()
+            pending.clear()
+            warnings.extend(res.warnings)
+            geo = geometries[(source.width, source.height)]
+            matrix, image_size = geo.matrix, (source.width, source.height)
+            measurements += res.measurements
+            total_frames += len(res.times)
+            fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
+            for kf in res.keyframes:
+                g = first_frame + kf.frame
+                t = table.time_s.get(g) if table is not None else None
+                t = res.times[kf.frame] if t is None else t
+                e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
+                rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
+            prev = None
+            for kf in res.keyframes:
+                if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
+                    warnings.append(
+                        f"{path.name}: no image motion from {res.times[prev]:.2f} s to {res.times[kf.frame]:.2f} s "
+                        "(train standing, or the picture frozen); one key frame per keyframes.max_gap_s"
+                    )
+                prev = kf.frame
+            for gap in res.gaps:
+                t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
+                gaps_out.append({"video": str(path), "start_frame": first_frame + gap.start, "end_frame": first_frame + gap.end,
+                                 "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
+                warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
+            if len(res.keyframes) < 2:
+                warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
+            first_frame += len(res.times)
+
+        header = io.StringIO()
+        writer = csv.writer(header, lineterminator="\n")
+        writer.writerow(KEYFRAMES_COLUMNS)
+        writer.writerows(rows)
+        (tmp / "keyframes.csv").write_text(header.getvalue(), encoding="utf-8")
+        overlaps = [float(r[6]) for r in rows if r[6]]
+        below = [o for o in overlaps if o < cfg.overlap - 0.10]
+        seconds = time.time() - started
+        assert matrix is not None and image_size is not None
+        report = {
+            "target_overlap": cfg.overlap,
+            "settings": cfg.model_dump(mode="json"),
+            "undistorted": camera is not None,
+            "camera_source": str(cam_file) if cam_file else None,
+            "camera": {
+                "model": "pinhole" if camera is not None else "raw (distorted)",
+                "width": image_size[0], "height": image_size[1],
+                "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
+            },
+            "frames": total_frames,
+            "keyframes": len(rows),
+            "measurements": measurements,
+            "overlap_min": min(overlaps) if overlaps else None,
+            "overlap_median": float(np.median(overlaps)) if overlaps else None,
+            "pairs_below_target_minus_10pct": len(below),
+            "gaps": gaps_out,
+            "seconds": round(seconds, 3),
+        }
+        import json
+
+        (tmp / "keyframes.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    summary = {
+        "frames": total_frames,
+        "keyframes": len(rows),
+        "target_overlap": cfg.overlap,
+        "overlap_median": report["overlap_median"],
+        "measurements": measurements,
+        "gaps": len(gaps_out),
+        "undistorted": camera is not None,
+    }
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+
+
+STAGE = Stage(
+    name="keyframes",
+    folder="keyframes",
+    section="keyframes",
+    after=(),  # reads calibration/ and ingest/ when they exist (see _inputs)
+    inputs=_inputs,
+    run=run,
+)

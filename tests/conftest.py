@@ -20,10 +20,23 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The ``test-small`` preset: 40 m straight at 20 km/h, half-resolution video (simulated once)."""
+    """The ``test-small`` preset: 40 m straight at 20 km/h, half-resolution video.
+
+    Simulated once per test run: under pytest-xdist the workers share the
+    run's base folder and take turns through a lock, so only the first one
+    renders. Tests must not modify it.
+    """
+    import fcntl
+    import os
+
     from railsight.sim.campaign import simulate_campaign
     from railsight.sim.presets import campaign_spec
 
-    out = tmp_path_factory.mktemp("campaigns") / "small"
-    simulate_campaign(out, campaign_spec("test-small"))
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "small_campaign"
+    with open(shared / "small_campaign.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "campaign.json").is_file():
+            simulate_campaign(out, campaign_spec("test-small"), overwrite=True)
     return out

@@ -40,3 +40,12 @@ def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
         if not (out / "campaign.json").is_file():
             simulate_campaign(out, campaign_spec("test-small"), overwrite=True)
     return out
+
+
+@pytest.fixture(scope="session")
+def hero5_chessboards():  # type: ignore[no-untyped-def]
+    """22 chessboard views through the paper's lens at 1920×1080 (seed 0), rendered once per worker."""
+    from railsight.core.lens import PAPER_HERO5
+    from railsight.sim.chessboard import render_chessboards
+
+    return render_chessboards(PAPER_HERO5, n_views=22, seed=0, supersample=3)

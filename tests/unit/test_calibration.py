@@ -10,15 +10,15 @@ import pytest
 from railsight.core import calibration as cal
 from railsight.core.lens import PAPER_HERO5, CameraModel, valid_field
 from railsight.errors import ParameterError, ProcessingError
-from railsight.sim.chessboard import ChessboardSet, render_chessboards
+from railsight.sim.chessboard import ChessboardSet
 
 TRUTH = PAPER_HERO5
 
 
 @pytest.fixture(scope="module")
-def boards() -> ChessboardSet:
+def boards(hero5_chessboards: ChessboardSet) -> ChessboardSet:
     """22 views at full 1920×1080 (the px targets would be loosened by downscaling)."""
-    return render_chessboards(TRUTH, n_views=22, seed=0, supersample=3)
+    return hero5_chessboards
 
 
 @pytest.fixture(scope="module")

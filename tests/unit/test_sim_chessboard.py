@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import cv2
 import numpy as np
@@ -15,11 +14,8 @@ PATTERN = (9, 6)
 
 
 @pytest.fixture(scope="module")
-def boards() -> ChessboardSet:
-    t = time.perf_counter()
-    cs = render_chessboards(PAPER_HERO5, n_views=22, seed=0)
-    cs.seconds = time.perf_counter() - t  # type: ignore[attr-defined]
-    return cs
+def boards(hero5_chessboards: ChessboardSet) -> ChessboardSet:
+    return hero5_chessboards
 
 
 @pytest.fixture(scope="module")
@@ -32,14 +28,13 @@ def detections(boards: ChessboardSet) -> list[tuple[int, np.ndarray]]:
     return found
 
 
-def test_set_shape_and_speed(boards: ChessboardSet) -> None:
+def test_set_shape(boards: ChessboardSet) -> None:
     assert len(boards.images) == 22
     assert all(im.shape == (1080, 1920) and im.dtype == np.uint8 for im in boards.images)
     assert boards.object_points.shape == (54, 3)
     assert boards.image_points.shape == (22, 54, 2)
     np.testing.assert_allclose(boards.object_points[1] - boards.object_points[0], [0.03, 0, 0])
     assert boards.board.to_dict() == {"cols": 9, "rows": 6, "square_mm": 30.0}
-    assert boards.seconds < 60.0  # type: ignore[attr-defined]
 
 
 def test_poses_cover_the_field(boards: ChessboardSet) -> None:

@@ -65,19 +65,24 @@ def _progress_bar() -> Progress:
     )
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        out.print(f"railsight {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
 def _root(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log what each stage does.")] = False,
-    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+    version: Annotated[
+        bool, typer.Option("--version", help="Print the version and exit.", is_eager=True, callback=_print_version)
+    ] = False,
 ) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    if version:
-        out.print(f"railsight {__version__}")
-        raise typer.Exit(0)
 
 
 @app.command()

@@ -69,3 +69,8 @@ def test_run_on_missing_project_is_one_line() -> None:
     result = railsight("run", "/nonexistent/project")
     assert result.returncode == 4
     assert result.stderr.strip().count("\n") == 0
+
+
+def test_version_and_module_entry_point() -> None:
+    result = railsight("--version")
+    assert result.returncode == 0 and result.stdout.startswith("railsight ")

@@ -136,8 +136,8 @@ class IngestSettings(_Section):
     stop_speed_mps: float = Field(0.5, ge=0, description="below this speed a frame counts as stopped (m/s)")
     clip_speed_tolerance: float = Field(0.15, gt=0, description="a clip ends when the speed leaves +-this fraction of its median")
     min_clip_frames: int = Field(15, ge=1, description="shorter clips are merged into the one before")
-    motion_sample_every: int = Field(3, ge=1, le=30, description="measure image motion on every n-th frame (speed correlation)")
-    motion_width: int = Field(160, ge=64, description="width of the gray frames used for image motion (px)")
+    motion_sample_every: int = Field(1, ge=1, le=30, description="measure image motion on the pair of frames k, k+1 for every n-th k (speed correlation)")
+    motion_width: int = Field(320, ge=64, description="width of the gray frames used for image motion (px)")
     motion_ground_fraction: float = Field(
         0.45, gt=0.05, le=1.0, description="lower fraction of the image (the ground) where motion is measured"
     )
@@ -154,7 +154,7 @@ class KeyframesSettings(_Section):
     )
     feature: Literal["sift", "orb"] = Field("orb", description="feature detector/descriptor: orb (fast) or sift")
     match_width: int = Field(480, ge=160, le=1920, description="width of the downscaled gray frames used for matching (px)")
-    max_features: int = Field(1500, ge=100, description="most feature points per frame")
+    max_features: int = Field(500, ge=100, description="most feature points per frame (more: slower matching, hardly more accurate overlap)")
     ratio: float = Field(0.8, gt=0, lt=1, description="Lowe's ratio test for a match")
     ransac_px: float = Field(1.5, gt=0, description="RANSAC inlier threshold of the homography, at match_width (px)")
     min_inliers: int = Field(25, ge=8, description="fewest homography inliers for two frames to count as matched")
@@ -172,6 +172,25 @@ class KeyframesSettings(_Section):
     jpeg_quality: int = Field(95, ge=50, le=100, description="JPEG quality of the written key frames")
 
 
+class ReconstructSettings(_Section):
+    """Structure from motion (pycolmap, CPU), GNSS pose priors and GCP georeferencing."""
+
+    max_image_size: int = Field(1600, ge=320, description="SIFT runs on images downscaled to this longest side (px)")
+    max_features: int = Field(4000, ge=200, description="most SIFT features per key frame")
+    sequential_overlap: int = Field(6, ge=1, description="match each key frame with this many following ones")
+    gnss_pair_radius_m: float = Field(15.0, ge=0, description="also match key frames whose GNSS positions are this close (m); 0: off")
+    refine_intrinsics: bool = Field(False, description="refine focal length and principal point in bundle adjustment (else held fixed)")
+    prior_sigma_m: float = Field(0.05, gt=0, description="standard deviation of a GNSS camera position used as pose prior (m)")
+    min_keyframes: int = Field(5, ge=3, description="fewest key frames to attempt a reconstruction")
+    gcp_max_distance_m: float = Field(30.0, gt=0, description="GCPs farther than this from the GNSS track are reported and ignored (m)")
+    gcp_ransac_m: float = Field(0.25, gt=0, description="inlier threshold of the robust GCP similarity fit (m)")
+    gcp_max_reproj_px: float = Field(4.0, gt=0, description="GCP image observations reprojecting worse than this are dropped (px)")
+    gcp_bundle_adjustment: bool = Field(True, description="bundle-adjust with the GCPs as fixed control points after the similarity fit")
+    max_gnss_offset_m: float = Field(1000.0, gt=0, description="a survey farther than this from the GNSS track is in the wrong CRS (error, m)")
+    num_threads: int = Field(-1, description="CPU threads for pycolmap (-1: all)")
+    seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
@@ -180,6 +199,7 @@ class Settings(_Section):
     calibrate: CalibrateSettings = Field(default_factory=CalibrateSettings)
     ingest: IngestSettings = Field(default_factory=IngestSettings)
     keyframes: KeyframesSettings = Field(default_factory=KeyframesSettings)
+    reconstruct: ReconstructSettings = Field(default_factory=ReconstructSettings)
 
     def section_hash(self, name: str) -> str:
         """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.

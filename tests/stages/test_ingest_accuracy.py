@@ -33,6 +33,8 @@ def _project(root: Path, campaign: Path, **ingest: object):  # type: ignore[no-u
 
 def test_clock_offset_and_positions_against_truth(small_campaign: Path, tmp_path: Path) -> None:
     world = json.loads((small_campaign / "truth" / "world.json").read_text())
+    # Flow over every consecutive pair at 320 px: what a sub-frame sync needs (the
+    # config's defaults, every 3rd pair at 160 px, give ~20-45 ms sigma at 20-40 km/h).
     project, settings = _project(tmp_path / "p", small_campaign)
     run_stage(stage_by_name("ingest"), project, settings, force=True)
     report = json.loads((project.root / "ingest" / "ingest.json").read_text())

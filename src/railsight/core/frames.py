@@ -6,6 +6,7 @@ of a projected CRS); the ingest stage does the file work around them.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -14,14 +15,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.core.timesync import ground_motion_px
 from railsight.core.trajectory import SmoothTrack, apply_lever_arm, group_clips, heading_deg
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 __all__ = [
-    "FramePositions", "MotionMeter", "chord_heading", "coverage_mask", "frame_positions", "ground_mask", "utm_epsg", "visual_speed",
+    "FramePositions", "GroundFlow", "MotionMeter", "chord_heading", "coverage_mask", "flow_scale", "frame_positions", "ground_mask",
+    "utm_epsg", "visual_speed",
 ]
 
 
@@ -58,92 +59,308 @@ def ground_mask(
     return mask
 
 
+def _poly_basis(points: NDArray[np.float32], width: int, height: int) -> FloatArray:
+    """Cubic polynomial basis ``(N, 10)`` in normalised image coordinates (a smooth flow model)."""
+    x = (points[:, 0].astype(float) - 0.5 * width) / width
+    y = (points[:, 1].astype(float) - 0.5 * height) / width
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, x**3, x * x * y, x * y * y, y**3], axis=1)
+
+
+def _tukey_weights(residual: FloatArray, floor: float) -> FloatArray:
+    scale = max(1.4826 * float(np.median(residual)), floor)
+    return np.clip(1.0 - (residual / (4.685 * scale)) ** 2, 0.0, None) ** 2
+
+
+class GroundFlow:
+    """Image motion of the ground at fixed pixels, for pairs of consecutive frames.
+
+    For a camera moving over the ground, the flow at a fixed pixel between two
+    consecutive frames is ``speed × pattern(pixel)`` plus small terms of the
+    camera's shake; the pattern is fixed by the lens, the mounting and the
+    ground.  The pixels are chosen once (corners of the first frame inside the
+    ground mask) and kept, so that the flows of all pairs can be compared point
+    by point (:func:`flow_scale`).
+
+    Periodic texture (sleepers every 0.6 m) makes the flow ambiguous once a
+    frame step exceeds half the period.  So every pair starts from a
+    prediction: the previous pair's scale times a smooth (cubic polynomial)
+    model of the pattern, fitted robustly while the train moves; the search
+    then only refines the prediction and lands on the right period.  Points
+    whose forward and backward flows disagree are dropped.
+
+    Parameters
+    ----------
+    first
+        A gray frame (sets the size and the measured pixels).
+    ground_fraction
+        Lower fraction of the image measured.
+    max_points
+        Pixels tracked.
+    fb_max_px
+        Largest forward-backward disagreement kept, pixels.
+    """
+
+    #: Flow (median, pixels) above which a pair teaches the pattern model.
+    MODEL_MIN_PX = 0.75
+
+    def __init__(
+        self, first: NDArray[np.uint8], ground_fraction: float = 0.45, max_points: int = 200, fb_max_px: float = 0.25
+    ) -> None:
+        h, w = first.shape[:2]
+        self.shape = (h, w)
+        mask = ground_mask(h, w, ground_fraction, first)
+        spacing = max(3.0, w / 40.0)
+        corners = cv2.goodFeaturesToTrack(first, maxCorners=max_points, qualityLevel=0.005, minDistance=spacing, mask=mask)
+        self.points = (corners.reshape(-1, 2) if corners is not None else np.zeros((0, 2))).astype(np.float32)
+        self._basis = _poly_basis(self.points, w, h)
+        self._fb = float(fb_max_px)
+        self._coef: FloatArray | None = None  # (10, 2) pattern model, unit scale
+        self._scale = 0.0  # scale of the last pair, in model units
+        self._learn: list[FloatArray] = []  # normalised flows teaching the model
+        self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+
+    def _predict(self) -> NDArray[np.float32] | None:
+        if self._coef is None:
+            return None
+        return (self.points + self._scale * (self._basis @ self._coef)).astype(np.float32)
+
+    def measure(self, a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """Flow ``(N, 2)`` (pixels, NaN where lost) at :attr:`points` from frame ``a`` to the next frame ``b``."""
+        p = self.points
+        out = np.full(p.shape, np.nan, dtype=np.float32)
+        if len(p) < 10:
+            return out
+        win = (11, 11)
+        guess = self._predict()
+        if guess is None:
+            moved, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, winSize=win, maxLevel=3, criteria=self._crit)
+        else:
+            moved, st, _ = cv2.calcOpticalFlowPyrLK(
+                a, b, p, guess, winSize=win, maxLevel=1, criteria=self._crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW
+            )
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(
+            b, a, moved, p.copy(), winSize=win, maxLevel=0, criteria=self._crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW
+        )
+        ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - p, axis=1) < self._fb)
+        flow = moved - p
+        out[ok] = flow[ok]
+        self._update(flow.astype(float), ok)
+        return out
+
+    def _update(self, flow: FloatArray, ok: BoolArray) -> None:
+        """Refresh the scale (and, while it is being learnt, the pattern model) from a pair's flow."""
+        if ok.sum() < 10:
+            return
+        f = flow[ok]
+        if self._coef is not None:
+            pred = self._basis[ok] @ self._coef
+            w = np.ones(len(f))
+            s = self._scale
+            for _ in range(3):
+                s = float((w[:, None] * f * pred).sum() / max((w[:, None] * pred * pred).sum(), 1e-12))
+                w = _tukey_weights(np.linalg.norm(f - s * pred, axis=1), 0.05)
+            self._scale = s
+            if len(self._learn) >= 8 or abs(s) * float(np.median(np.linalg.norm(pred, axis=1))) < self.MODEL_MIN_PX:
+                return
+            norm = np.full(flow.shape, np.nan)
+            norm[ok] = f / s
+        else:
+            mag = float(np.median(np.linalg.norm(f, axis=1)))
+            if mag < self.MODEL_MIN_PX:
+                return
+            norm = np.full(flow.shape, np.nan)
+            norm[ok] = f / mag
+        self._learn.append(norm)
+        # Robust cubic fit of the pooled normalised flows (periodic texture and shake are outliers).
+        stack = np.array(self._learn)
+        good = np.isfinite(stack[..., 0])
+        rows = np.nonzero(good)[1]
+        basis = self._basis[rows]
+        target = stack[good]
+        w = np.ones(len(target))
+        coef = np.zeros((basis.shape[1], 2))
+        for _ in range(6):
+            sw = np.sqrt(w)[:, None]
+            coef = np.linalg.lstsq(basis * sw, target * sw, rcond=None)[0]
+            w = _tukey_weights(np.linalg.norm(target - basis @ coef, axis=1), 0.02)
+        if self._coef is None:  # the first fit's unit is this pair's median flow
+            self._scale = float(np.median(np.linalg.norm(f, axis=1)))
+        self._coef = coef
+
+
+def flow_scale(flows: NDArray[np.floating], shake_components: int = 0, min_points: int = 10) -> FloatArray:
+    """One scale factor per pair: the pairs' ground flows as multiples of one learnt pattern.
+
+    The flow at each fixed pixel is ``scale_k × pattern(pixel)``; the pattern
+    is the per-pixel median of the flows over the pairs (each divided by its
+    pair's scale) and each scale the robust (Tukey) least-squares factor
+    between a pair's flow and the pattern, iterated.  Points off the pattern
+    (aliased periodic texture, moving objects, lost tracks) get no weight.
+
+    Parameters
+    ----------
+    flows
+        ``(pairs, points, 2)`` flows in pixels, NaN where a point was lost.
+    shake_components
+        Also fit this many shake patterns (camera vibration), learnt as the
+        principal components of the flows' fast (sub-second) variations.
+    min_points
+        Fewest valid points for a pair to get a scale.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(pairs,)`` scale (unit: the pattern's; only ratios matter), NaN where unmeasurable.
+    """
+    F = np.asarray(flows, dtype=float)
+    n = F.shape[0]
+    out = np.full(n, np.nan)
+    if n == 0 or F.shape[1] < min_points:
+        return out
+    valid = np.isfinite(F[..., 0]) & np.isfinite(F[..., 1])
+    counts = valid.sum(axis=1)
+    mag = np.where(valid, np.hypot(F[..., 0], F[..., 1]), np.nan)
+    s = np.full(n, np.nan)
+    enough = counts >= min_points
+    if not enough.any():
+        return out
+    s[enough] = np.nanmedian(mag[enough], axis=1)
+    for _ in range(3):
+        moving = enough & (np.abs(s) > 1e-3 * max(float(np.nanmax(np.abs(s))), 1e-9))
+        if moving.sum() < 2:
+            break
+        with warnings.catch_warnings():  # points lost in every pair: NaN pattern, left out below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            pattern = np.nanmedian(F[moving] / s[moving, None, None], axis=0)  # (points, 2)
+        pok = np.isfinite(pattern[:, 0])
+        basis = [pattern]
+        if shake_components > 0 and moving.sum() > 4 * shake_components:
+            basis += _shake_patterns(F, s, pattern, moving, shake_components)
+        for k in np.nonzero(enough)[0]:
+            g = valid[k] & pok
+            if g.sum() < min_points:
+                s[k] = np.nan
+                continue
+            f = F[k, g].ravel()
+            B = np.stack([b[g].ravel() for b in basis], axis=1)
+            w = np.ones(f.size)
+            coef = np.zeros(B.shape[1])
+            for _ in range(4):
+                sw = np.sqrt(w)
+                coef = np.linalg.lstsq(B * sw[:, None], f * sw, rcond=None)[0]
+                res = np.abs(f - B @ coef).reshape(-1, 2).sum(axis=1)
+                w = np.repeat(_tukey_weights(res, 1e-3), 2)
+            s[k] = coef[0]
+    out[:] = s
+    return out
+
+
+def _shake_patterns(F: FloatArray, s: FloatArray, pattern: FloatArray, moving: BoolArray, count: int) -> list[FloatArray]:
+    """Principal flow patterns of the pairs' fast variations (camera shake)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    pok = np.isfinite(pattern[:, 0])
+    idx = np.nonzero(moving)[0]
+    model = s[idx, None, None] * pattern[None]
+    fill = np.where(np.isfinite(F[idx]), F[idx], model)[:, pok].reshape(len(idx), -1)
+    fill = np.where(np.isfinite(fill), fill, 0.0)
+    fast = fill - gaussian_filter1d(fill, 4.0, axis=0, mode="nearest")
+    _u, _sv, vt = np.linalg.svd(fast, full_matrices=False)
+    out = []
+    for comp in vt[:count]:
+        full = np.zeros(pattern.shape)
+        full[pok] = comp.reshape(-1, 2)
+        out.append(full)
+    return out
+
+
 def visual_speed(
     times_s: FloatArray,
     grays: Mapping[int, NDArray[np.uint8]],
     ground_fraction: float = 0.45,
 ) -> tuple[FloatArray, FloatArray]:
-    """Image motion speed (pixels per second) between consecutive sampled frames.
+    """Image speed of the ground (pattern units per second) for each pair of consecutive frames given.
 
     Parameters
     ----------
     times_s
         Presentation time of every frame.
     grays
-        ``{frame index: gray image}`` for the sampled frames (same size).
+        ``{frame index: gray image}`` (same size); each frame ``k`` given with
+        frame ``k + 1`` makes a pair.
     ground_fraction
         Lower fraction of the image measured.
 
     Returns
     -------
     t, speed
-        Mid-times of each pair of consecutive sampled frames and the median
-        feature motion divided by their time difference (NaN where too few
-        features were tracked).
+        Mid-times of the pairs and the ground flow's scale (:func:`flow_scale`)
+        over their time difference; NaN where too few points were tracked.
     """
-    idx = sorted(grays)
-    if len(idx) < 2:
-        return np.zeros(0), np.zeros(0)
-    h, w = grays[idx[0]].shape[:2]
-    mask = ground_mask(h, w, ground_fraction, grays[idx[0]])
-    t_out = np.empty(len(idx) - 1)
-    v_out = np.empty(len(idx) - 1)
-    for k, (a, b) in enumerate(zip(idx[:-1], idx[1:], strict=True)):
-        ta, tb = float(times_s[a]), float(times_s[b])
-        t_out[k] = 0.5 * (ta + tb)
-        dt = tb - ta
-        v_out[k] = ground_motion_px(grays[a], grays[b], mask) / dt if dt > 0 else np.nan
-    return t_out, v_out
+    meter = MotionMeter(ground_fraction, threaded=False)
+    for i in sorted(grays):
+        meter.add(i, float(times_s[i]), grays[i])
+    return meter.result()
 
 
 class MotionMeter:
-    """Ground motion between consecutive sampled frames, measured as frames arrive.
+    """Ground motion between consecutive frames, measured as the frames arrive.
 
-    With ``threaded`` the measurement runs in one worker thread (OpenCV
-    releases the GIL), overlapping the decoder, so that synchronising by
-    speed costs little more than decoding.
+    Give it frames in order (``add``); every frame that directly follows the
+    previous one given (``index`` one more) closes a pair, whose flow is
+    measured by :class:`GroundFlow`.  Frames pairs ``(k, k + 1)`` for every
+    n-th ``k`` (``scan_video(..., gray_pairs_every=n)``) thus cost one flow per n
+    frames and are never further apart than one frame period: no aliasing on
+    periodic sleepers at the speeds of a survey.  With ``threaded`` the
+    measurement runs in one worker thread (OpenCV releases the GIL),
+    overlapping the decoder.
 
     Parameters
     ----------
     ground_fraction
         Lower fraction of the image measured.
-    max_corners
-        Features tracked per pair.
+    max_points
+        Pixels tracked per pair.
     threaded
         Measure in a worker thread.
     """
 
-    def __init__(self, ground_fraction: float = 0.45, max_corners: int = 100, threaded: bool = True) -> None:
+    def __init__(self, ground_fraction: float = 0.45, max_points: int = 200, threaded: bool = True) -> None:
         self._fraction = ground_fraction
-        self._corners = max_corners
+        self._points = max_points
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="motion") if threaded else None
-        self._prev: tuple[float, NDArray[np.uint8]] | None = None
-        self._mask: NDArray[np.uint8] | None = None
-        self._pairs: list[tuple[float, float, Future[float] | float]] = []
+        self._prev: tuple[int, float, NDArray[np.uint8]] | None = None
+        self._flow: GroundFlow | None = None
+        self._pairs: list[tuple[float, float, Future[NDArray[np.float32]] | NDArray[np.float32]]] = []
+
+    def _measure(self, a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.float32]:
+        if self._flow is None:
+            self._flow = GroundFlow(a, self._fraction, self._points)
+        return self._flow.measure(a, b)
 
     def add(self, index: int, time_s: float, gray: NDArray[np.uint8]) -> None:
-        """Take the next sampled frame (``index`` unused; the signature fits ``scan_video``'s ``on_gray``)."""
-        if self._mask is None:
-            self._mask = ground_mask(gray.shape[0], gray.shape[1], self._fraction, gray)
-        if self._prev is not None:
-            t0, g0 = self._prev
+        """Take the next frame given (the signature fits ``scan_video``'s ``on_gray``)."""
+        if self._prev is not None and index == self._prev[0] + 1:
+            _, t0, g0 = self._prev
             if self._pool is not None:
-                job: Future[float] | float = self._pool.submit(ground_motion_px, g0, gray, self._mask, self._corners)
+                job: Future[NDArray[np.float32]] | NDArray[np.float32] = self._pool.submit(self._measure, g0, gray)
             else:
-                job = ground_motion_px(g0, gray, self._mask, self._corners)
+                job = self._measure(g0, gray)
             self._pairs.append((0.5 * (t0 + time_s), time_s - t0, job))
-        self._prev = (time_s, gray)
+        self._prev = (index, time_s, gray)
 
     def result(self) -> tuple[FloatArray, FloatArray]:
-        """Mid-times of the pairs and image speed (px/s; NaN where untrackable)."""
+        """Mid-times of the pairs and image speed (pattern units per second; NaN where unmeasurable)."""
         t = np.array([p[0] for p in self._pairs], dtype=float)
-        v = np.empty(t.size)
-        for k, (_, dt, job) in enumerate(self._pairs):
-            px = job.result() if isinstance(job, Future) else job
-            v[k] = px / dt if dt > 0 else np.nan
+        dt = np.array([p[1] for p in self._pairs], dtype=float)
+        flows = [job.result() if isinstance(job, Future) else job for _, _, job in self._pairs]
         if self._pool is not None:
             self._pool.shutdown()
-        return t, v
+        if not flows:
+            return t, np.zeros(0)
+        scale = flow_scale(np.stack(flows))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return t, np.where(dt > 0, scale / dt, np.nan)
 
 
 def coverage_mask(t: FloatArray, fix_t: FloatArray, max_gap_s: float) -> tuple[BoolArray, BoolArray]:

@@ -76,6 +76,45 @@ def _pearson(a: FloatArray, b: FloatArray) -> float:
     return float((a * b).sum() / denom) if denom > 0 else float("nan")
 
 
+def _hampel(v: FloatArray, half: int = 5, k: float = 4.0) -> FloatArray:
+    """``v`` with gross outliers (over ``k`` robust sigmas, at least ``k`` × 5 %, from the running median) set to NaN."""
+    n = v.size
+    if n < 2 * half + 1:
+        return v
+    pad = np.pad(v, half, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
+    med = np.median(windows, axis=1)
+    dev = np.abs(v - med)
+    # Floor: quantised or nearly constant profiles have a zero MAD; only gross outliers go.
+    scale = max(1.4826 * float(np.median(dev)), 0.05 * float(np.median(np.abs(v))))
+    out = v.copy()
+    if scale > 0:
+        out[dev > k * scale] = np.nan
+    return out
+
+
+def _gauss_smooth(t: FloatArray, v: FloatArray, sigma_s: float) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Gaussian-weighted mean of irregular samples at their own times, and which lie ``2 sigma`` inside the ends."""
+    out = np.empty_like(v)
+    reach = 3.0 * sigma_s
+    lo = np.searchsorted(t, t - reach)
+    hi = np.searchsorted(t, t + reach, side="right")
+    for i in range(t.size):
+        d = (t[lo[i] : hi[i]] - t[i]) / sigma_s
+        w = np.exp(-0.5 * d * d)
+        out[i] = float((w * v[lo[i] : hi[i]]).sum() / w.sum())
+    inner = (t - t[0] >= 2.0 * sigma_s) & (t[-1] - t >= 2.0 * sigma_s)
+    return out, inner
+
+
+def _gauss_grid(t: FloatArray, v: FloatArray, sigma_s: float) -> FloatArray:
+    """The same Gaussian low-pass on a regularly sampled profile (edges: nearest value)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    step = float(np.median(np.diff(t)))
+    return np.asarray(gaussian_filter1d(v, sigma_s / step, mode="nearest"), dtype=float) if step > 0 else v
+
+
 def offset_from_speed_correlation(
     video_t: FloatArray,
     visual_speed: FloatArray,
@@ -84,6 +123,7 @@ def offset_from_speed_correlation(
     search: tuple[float, float] | None = None,
     step_s: float | None = None,
     min_overlap: float = 0.8,
+    smooth_s: float = 0.2,
 ) -> ClockOffset:
     """Find the offset that best aligns the visual and GNSS speed profiles.
 
@@ -98,6 +138,16 @@ def offset_from_speed_correlation(
         ``min_overlap`` of the video inside the GNSS span.
     step_s
         Coarse search step; default: the median video sample interval.
+    min_overlap
+        Fewest of the video's samples that must fall inside the GNSS span.
+    smooth_s
+        Standard deviation (s) of the Gaussian low-pass applied to both
+        profiles alike before they are compared (0: none).  Image motion
+        carries the camera's shake (several hertz) on top of the speed, while
+        a train's speed changes over seconds; the same zero-phase filter on
+        both sides removes the shake without shifting the peak.  Visual
+        samples nearer than ``2 × smooth_s`` to the ends of the video are
+        left out, and gross outliers (Hampel test) are dropped first.
 
     Returns
     -------
@@ -121,6 +171,15 @@ def offset_from_speed_correlation(
             "the speed hardly varies, so the video clock cannot be matched to GNSS by speed",
             hint="set ingest.clock_offset_s by hand, or use a GoPro file with GPS time",
         )
+    if smooth_s > 0:
+        vs = _hampel(vs)
+        keep = np.isfinite(vs)
+        vt, vs = vt[keep], vs[keep]
+        vs, inner = _gauss_smooth(vt, vs, smooth_s)
+        if inner.sum() >= 20:
+            vt, vs = vt[inner], vs[inner]
+        if gt.size > 1:
+            gs = _gauss_grid(gt, gs, smooth_s)
     step = float(step_s) if step_s else float(np.median(np.diff(vt)))
     duration = vt[-1] - vt[0]
     if search is None:

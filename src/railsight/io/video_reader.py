@@ -298,6 +298,7 @@ def scan_video(
     progress: Callable[[int], None] | None = None,
     on_gray: Callable[[int, float, NDArray[np.uint8]], None] | None = None,
     info: VideoInfo | None = None,
+    gray_pairs_every: int | None = None,
 ) -> FrameScan:
     """Decode a whole video: every frame's time, and gray images of every ``gray_every``-th frame.
 
@@ -319,6 +320,10 @@ def scan_video(
         and the images are not kept in :attr:`FrameScan.gray`.
     info
         The file's :func:`probe_video`, if the caller has it already (saves opening it again).
+    gray_pairs_every
+        Instead of ``gray_every``: keep pairs of consecutive frames
+        ``(0, 1), (n, n + 1), (2n, 2n + 1), ...`` (image motion measured over
+        one frame period, every n-th frame); 1: every frame.
 
     Returns
     -------
@@ -336,7 +341,12 @@ def scan_video(
     every = max(1, int(gray_every))
     times: list[float] = []
     gray: dict[int, NDArray[np.uint8]] = {}
-    for fr in iter_frames(path, gray_width, (lambda i: i % every == 0), threads, errors.append):
+    if gray_pairs_every is not None:
+        n = max(1, int(gray_pairs_every))
+        want = (lambda i: i % n <= 1) if n > 1 else (lambda i: True)
+    else:
+        want = lambda i: i % every == 0  # noqa: E731
+    for fr in iter_frames(path, gray_width, want, threads, errors.append):
         times.append(fr.time_s)
         if fr.gray is not None:
             if on_gray is not None:

@@ -559,7 +559,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         scan = scan_video(
             path,
             gray_width=cfg.motion_width if need_motion else None,
-            gray_every=cfg.motion_sample_every,
+            gray_pairs_every=cfg.motion_sample_every,
             progress=progress.advance,
             on_gray=meter.add if meter is not None else None,
             info=info,

@@ -49,6 +49,7 @@ __all__ = [
     "drop_static",
     "estimate_homography",
     "make_detector",
+    "mask_bounds",
     "match_features",
     "overlap",
     "region_masks",
@@ -185,25 +186,97 @@ class Features:
         return int(self.points.shape[0])
 
 
-def make_detector(kind: FeatureKind = "orb", max_features: int = 1500) -> cv2.Feature2D:
-    """An OpenCV detector/descriptor: ``cv2.SIFT`` or ``cv2.ORB``."""
+def make_detector(kind: FeatureKind = "orb", max_features: int = 500, levels: int = 4) -> cv2.Feature2D:
+    """An OpenCV detector/descriptor: ``cv2.SIFT`` or ``cv2.ORB``.
+
+    Parameters
+    ----------
+    kind
+        ``"orb"`` (binary, fast) or ``"sift"``.
+    max_features
+        Most key points kept per image (the strongest).
+    levels
+        ORB pyramid levels (scale factor 1.2 each).  Consecutive key frames at
+        the overlaps used here differ in scale by well under 1.2² on the track
+        bed, so four levels (1.7×) suffice; each level costs detection time.
+    """
     if kind == "sift":
         return cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
     if kind == "orb":
-        return cv2.ORB_create(nfeatures=max_features, scaleFactor=1.2, nlevels=6, edgeThreshold=15, patchSize=15, fastThreshold=10)
+        return cv2.ORB_create(nfeatures=max_features, scaleFactor=1.2, nlevels=levels, edgeThreshold=15, patchSize=15, fastThreshold=10)
     raise ParameterError(f"feature {kind!r} is not sift or orb")
 
 
-def detect_features(gray: Gray, mask: Mask | None, detector: cv2.Feature2D, kind: FeatureKind) -> Features:
-    """Detect and describe features of ``gray`` inside ``mask``."""
-    m = None if mask is None else mask.astype(np.uint8) * 255
-    kps, desc = detector.detectAndCompute(gray, m)
+#: Rows/columns kept around a detection mask's bounding box when cropping: at
+#: least ORB's ``edgeThreshold``, so that cropping finds the same points as
+#: detecting in the whole image.
+_CROP_MARGIN = 16
+
+
+def mask_bounds(mask: Mask, margin: int = _CROP_MARGIN) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the bounding box of ``mask``'s True pixels, grown by ``margin`` (clipped).
+
+    The whole image when the mask is empty.
+    """
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return 0, 0, w, h
+    return (
+        max(0, int(cols[0]) - margin),
+        max(0, int(rows[0]) - margin),
+        min(w, int(cols[-1]) + 1 + margin),
+        min(h, int(rows[-1]) + 1 + margin),
+    )
+
+
+def detect_features(
+    gray: Gray,
+    mask: Mask | None,
+    detector: cv2.Feature2D,
+    kind: FeatureKind,
+    bounds: tuple[int, int, int, int] | None = None,
+    mask_u8: NDArray[np.uint8] | None = None,
+) -> Features:
+    """Detect and describe features of ``gray`` inside ``mask``.
+
+    Parameters
+    ----------
+    gray, mask
+        The image and where key points may lie (None: anywhere).
+    detector, kind
+        From :func:`make_detector`.
+    bounds
+        :func:`mask_bounds` of ``mask``, when the caller has it (it is the
+        same for every frame of a video).  Detection runs on that crop only:
+        the pyramid and corner search of the sky rows would be wasted.
+    mask_u8
+        ``mask`` as 0/255 ``uint8`` (saves the conversion per call).
+
+    Returns
+    -------
+    Features
+        Points in ``gray``'s pixel coordinates.
+    """
+    if mask is None:
+        kps, desc = detector.detectAndCompute(gray, None)
+        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
+        return Features(pts, desc, kind)
+    x0, y0, x1, y1 = mask_bounds(mask) if bounds is None else bounds
+    m = mask.astype(np.uint8) * 255 if mask_u8 is None else mask_u8
+    kps, desc = detector.detectAndCompute(gray[y0:y1, x0:x1], m[y0:y1, x0:x1])
     pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
+    pts += np.array([x0, y0], np.float32)
     return Features(pts, desc, kind)
 
 
 def match_features(a: Features, b: Features, ratio: float = 0.8) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Match ``a`` to ``b`` (nearest neighbour with Lowe's ratio test and a mutual check).
+    """Match ``a`` to ``b``: nearest neighbour with Lowe's ratio test, one to one.
+
+    Each point of ``b`` keeps only the closest of the points of ``a`` that
+    chose it.  That is the part of a mutual (reverse) check that matters for
+    the homography vote, without a second, equally expensive, matching pass.
 
     Returns
     -------
@@ -214,21 +287,16 @@ def match_features(a: Features, b: Features, ratio: float = 0.8) -> tuple[NDArra
     if a.descriptors is None or b.descriptors is None or len(a) < 2 or len(b) < 2:
         return empty, empty
     norm = cv2.NORM_HAMMING if a.kind == "orb" else cv2.NORM_L2
-    matcher = cv2.BFMatcher(norm)
-    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    back = matcher.match(b.descriptors, a.descriptors)
-    reverse = {m.queryIdx: m.trainIdx for m in back}
-    ia, ib = [], []
-    for pair in knn:
-        if len(pair) < 2:
-            continue
-        m, n = pair
-        if m.distance < ratio * n.distance and reverse.get(m.trainIdx) == m.queryIdx:
-            ia.append(m.queryIdx)
-            ib.append(m.trainIdx)
-    if not ia:
+    knn = cv2.BFMatcher(norm).knnMatch(a.descriptors, b.descriptors, k=2)
+    pairs = [(m.queryIdx, m.trainIdx, m.distance) for m, n in (p for p in knn if len(p) == 2) if m.distance < ratio * n.distance]
+    if not pairs:
         return empty, empty
-    return a.points[ia], b.points[ib]
+    arr = np.array(pairs, dtype=np.float64)
+    qi, ti, dist = arr[:, 0].astype(np.intp), arr[:, 1].astype(np.intp), arr[:, 2]
+    # One to one: sort by (train index, distance) and keep the first of each train index.
+    order = np.lexsort((dist, ti))
+    keep = order[np.r_[True, ti[order][1:] != ti[order][:-1]]]
+    return a.points[qi[keep]], b.points[ti[keep]]
 
 
 def estimate_homography(
@@ -331,9 +399,10 @@ def overlap(
     """The paper's overlap of ``cand`` with ``key`` (both detected inside ``masks.region``).
 
     Matches that do not move (``static_px``, see :func:`drop_static`) are left
-    out while enough others move: dirt on the windscreen, a burnt-in overlay
-    or a texture stuck to the camera would otherwise win the RANSAC vote with
-    the identity and report full overlap.
+    out while enough others move: dirt on the windscreen, dashboard
+    reflections, a burnt-in overlay or the locomotive's hood would otherwise
+    win the RANSAC vote with the identity and report full overlap.  (Cheap:
+    one norm per match.)
     """
     pk, pc = match_features(key, cand, ratio)
     pk, pc = drop_static(pk, pc, static_px, min_inliers)

@@ -23,8 +23,11 @@ speed that predicts the next key frame).  Writes into ``keyframes/``:
 
 How: each video is decoded once, sequentially (PyAV, FFmpeg threads); only
 frames the search asks for are converted (the luma plane, area-downscaled to
-``match_width``, then undistorted with precomputed maps) and only key frames
-are converted at full size.  The search (:mod:`railsight.core.keyframe_selection`)
+``match_width`` by libswscale, then undistorted with maps built once per
+video size), features are detected once per frame inside the overlap
+region's bounding box and kept for as long as the frame is the key frame,
+and only key frames are converted at full size: colour conversion,
+undistortion (fixed-point maps) and JPEG coding run in a worker thread.  The search (:mod:`railsight.core.keyframe_selection`)
 predicts the next key frame from the speed in frames.csv (same distance as the
 last spacing) or the last spacing in frames, brackets and bisects, so a few
 overlap measurements (:mod:`railsight.core.overlap`) per key frame suffice.
@@ -69,6 +72,8 @@ __all__ = ["KEYFRAMES_COLUMNS", "STAGE", "camera_path", "run", "with_overlap"]
 
 KEYFRAMES_COLUMNS = ("frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers")
 MIN_FRAMES = 2
+#: Key frames queued for writing at most (each holds a decoded full-size frame).
+MAX_PENDING_WRITES = 8
 
 
 def with_overlap(settings: Settings, overlap: float) -> Settings:
@@ -226,12 +231,32 @@ class _FrameSource:
         self._container.close()
 
 
+#: Pixel formats whose first plane is the 8-bit luma.
+_PLANAR_LUMA = frozenset(("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"))
+
+
 def _luma(frame: Any) -> NDArray[np.uint8]:
     """The full-size gray (luma) image of a PyAV frame, without a colour conversion where possible."""
-    if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"):
+    if frame.format.name in _PLANAR_LUMA:
         plane = frame.planes[0]
         return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
     return frame.to_ndarray(format="gray")
+
+
+def _small_luma(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
+    """The luma of a PyAV frame area-downscaled to ``size`` (``(width, height)``).
+
+    libswscale scales in the frame's own pixel format (no range or colour
+    conversion, so the values are the luma's, as :func:`_luma` gives) and
+    reads the 1080p plane about five times faster than ``cv2.resize``
+    (INTER_AREA) on it; the two agree to one grey level.
+    """
+    w, h = size
+    if frame.format.name in _PLANAR_LUMA:
+        small = frame.reformat(w, h, format=frame.format.name, interpolation="AREA")
+        plane = small.planes[0]
+        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:h, :w].copy()
+    return cv2.resize(_luma(frame), size, interpolation=cv2.INTER_AREA)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -247,6 +272,16 @@ class _Geometry:
     masks: ov.RegionMasks  # at match size, undistorted
     full_image_mask: NDArray[np.bool_]  # full size, undistorted
     matrix: NDArray[np.float64]  # pinhole K of the undistorted full-size images
+    full_fixed: tuple[NDArray[np.int16], NDArray[np.uint16]] | None = None  # full_maps in OpenCV's fixed point
+
+    def undistort_full(self, bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The full-size undistorted image (black outside the valid field)."""
+        if self.full_fixed is None:
+            return bgr
+        # Fixed-point maps: remap skips converting float coordinates per call.
+        # Pixels outside the field map far outside the frame, so the constant
+        # border paints them black without a separate masking pass.
+        return cv2.remap(bgr, self.full_fixed[0], self.full_fixed[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _small_size(width: int, height: int, match_width: int) -> tuple[int, int]:
@@ -310,7 +345,15 @@ def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings
         offset = (mx, my)
     masks = ov.region_masks(valid_small, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction, target, offset)
     full_masks = ov.region_masks(valid_full, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
-    return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix)
+    fixed = None
+    if full is not None:
+        outside = -16.0  # farther than the bilinear footprint: exactly the border colour
+        fixed = cv2.convertMaps(
+            np.where(full.valid, full.map_x, outside).astype(np.float32),
+            np.where(full.valid, full.map_y, outside).astype(np.float32),
+            cv2.CV_16SC2,
+        )
+    return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix, fixed)
 
 
 def _scaled_lens(camera: Any, fx_scale: float, fy_scale: float) -> Any:
@@ -354,7 +397,7 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             break
-        samples.append(cv2.resize(_luma(fr), _small_size(source.width, source.height, cfg.match_width), interpolation=cv2.INTER_AREA))
+        samples.append(_small_luma(fr, _small_size(source.width, source.height, cfg.match_width)))
     if len(samples) < MIN_FRAMES:
         raise InputError(
             f"{source.path}: too short ({len(samples)} frame{'s' if len(samples) != 1 else ''}); key frames need at least {MIN_FRAMES}",
@@ -363,6 +406,9 @@ def _select_in_video(
     geo: _Geometry = geometry_for(source.width, source.height, samples)
     detector = ov.make_detector(cfg.feature, cfg.max_features)
     region = geo.masks.region
+    # The same for every frame: computed once.
+    region_bounds = ov.mask_bounds(region)
+    region_u8 = region.astype(np.uint8) * 255
     feats: dict[int, ov.Features] = {}
 
     def features(i: int) -> ov.Features | None:
@@ -371,10 +417,10 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             return None
-        small = cv2.resize(_luma(fr), geo.small_size, interpolation=cv2.INTER_AREA)
+        small = _small_luma(fr, geo.small_size)
         if geo.small_maps is not None:
             small = cv2.remap(small, geo.small_maps.map_x, geo.small_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
-        f = ov.detect_features(small, region, detector, cfg.feature)
+        f = ov.detect_features(small, region, detector, cfg.feature, bounds=region_bounds, mask_u8=region_u8)
         feats[i] = f
         return f
 
@@ -508,7 +554,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
             def write_key(local: int, frame: Any, geo: _Geometry, first: int = first_frame) -> None:
                 name = f"{first + local:06d}.jpg"
-                bgr = frame.to_ndarray(format="bgr24")
                 key = id(geo)
                 if key not in mask_png:
                     ok, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
@@ -516,14 +561,17 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 png = mask_png[key]
 
                 def work() -> None:
-                    img = bgr
-                    if geo.full_maps is not None:
-                        img = cv2.remap(bgr, geo.full_maps.map_x, geo.full_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
-                        img[~geo.full_maps.valid] = 0
+                    # The colour conversion, undistortion and JPEG coding (the
+                    # bulk of a key frame's cost; OpenCV and libswscale release
+                    # the GIL) overlap with decoding and matching.
+                    img = geo.undistort_full(frame.to_ndarray(format="bgr24"))
                     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
                     (tmp / "images" / name).write_bytes(buf.tobytes())
                     (tmp / "masks" / f"{name}.png").write_bytes(png)
 
+                # Bound the backlog: each queued key frame holds a decoded frame.
+                while len(pending) >= MAX_PENDING_WRITES:
+                    pending.pop(0).result()
                 pending.append(pool.submit(work))
 
             source = _FrameSource(path)

@@ -175,17 +175,20 @@ class KeyframesSettings(_Section):
 class ReconstructSettings(_Section):
     """Structure from motion (pycolmap, CPU), GNSS pose priors and GCP georeferencing."""
 
-    max_image_size: int = Field(1600, ge=320, description="SIFT runs on images downscaled to this longest side (px)")
-    max_features: int = Field(4000, ge=200, description="most SIFT features per key frame")
-    sequential_overlap: int = Field(6, ge=1, description="match each key frame with this many following ones")
-    gnss_pair_radius_m: float = Field(15.0, ge=0, description="also match key frames whose GNSS positions are this close (m); 0: off")
+    max_image_size: int = Field(1280, ge=320, description="SIFT runs on images downscaled to this longest side (px)")
+    max_features: int = Field(2000, ge=200, description="most SIFT features per key frame")
+    sequential_overlap: int = Field(4, ge=1, description="match each key frame with this many following ones")
+    gnss_pair_radius_m: float = Field(5.0, ge=0, description="also match key frames whose GNSS positions are this close (m); 0: off")
+    mapper_pose_priors: bool = Field(
+        False, description="give the GNSS positions to COLMAP's mapper as pose priors (else: aligned after mapping by a robust similarity)"
+    )
     refine_intrinsics: bool = Field(False, description="refine focal length and principal point in bundle adjustment (else held fixed)")
     prior_sigma_m: float = Field(0.05, gt=0, description="standard deviation of a GNSS camera position used as pose prior (m)")
     min_keyframes: int = Field(5, ge=3, description="fewest key frames to attempt a reconstruction")
     gcp_max_distance_m: float = Field(30.0, gt=0, description="GCPs farther than this from the GNSS track are reported and ignored (m)")
     gcp_ransac_m: float = Field(0.25, gt=0, description="inlier threshold of the robust GCP similarity fit (m)")
     gcp_max_reproj_px: float = Field(4.0, gt=0, description="GCP image observations reprojecting worse than this are dropped (px)")
-    gcp_bundle_adjustment: bool = Field(True, description="bundle-adjust with the GCPs as fixed control points after the similarity fit")
+    gcp_bundle_adjustment: bool = Field(False, description="bundle-adjust with the GCPs as fixed control points after the similarity fit (experimental)")
     max_gnss_offset_m: float = Field(1000.0, gt=0, description="a survey farther than this from the GNSS track is in the wrong CRS (error, m)")
     num_threads: int = Field(-1, description="CPU threads for pycolmap (-1: all)")
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")

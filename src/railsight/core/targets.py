@@ -1,0 +1,132 @@
+"""Automatic detection of ground-control targets (ArUco markers) in images.
+
+Pure functions on arrays.  A detection's centre is the intersection of the
+marker's two diagonals: for a flat square seen in perspective that is the
+image of the square's centre exactly (a projective map keeps lines and their
+intersections), whereas the mean of the four corners is biased towards the
+nearer side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.errors import ParameterError
+
+__all__ = ["TargetDetection", "aruco_dictionary", "detect_aruco", "diagonal_intersection"]
+
+
+@dataclass(frozen=True)
+class TargetDetection:
+    """One marker seen in one image.
+
+    Attributes
+    ----------
+    id
+        Marker id (the GCP id in gcps.csv).
+    corners
+        ``(4, 2)`` sub-pixel corners in OpenCV's order (clockwise from top-left of the marker).
+    center
+        Image of the marker centre (diagonal intersection), pixels.
+    side_px
+        Mean side length in the image (pixels), a size/quality measure.
+    """
+
+    id: int
+    corners: NDArray[np.float64]
+    center: NDArray[np.float64]
+    side_px: float
+
+
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """The OpenCV predefined dictionary called ``name`` (e.g. ``DICT_4X4_50``).
+
+    Raises
+    ------
+    ParameterError
+        If OpenCV has no dictionary of that name.
+    """
+    code = getattr(cv2.aruco, str(name).upper(), None)
+    if not isinstance(code, int) or not str(name).upper().startswith("DICT_"):
+        raise ParameterError(f"unknown ArUco dictionary {name!r}", hint="use an OpenCV name such as DICT_4X4_50")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def diagonal_intersection(corners: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Intersection of the diagonals 0–2 and 1–3 of a quadrilateral (falls back to the corner mean)."""
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    p0, p1, p2, p3 = (np.array([x, y, 1.0]) for x, y in c)
+    x = np.cross(np.cross(p0, p2), np.cross(p1, p3))
+    if abs(x[2]) < 1e-12:
+        return c.mean(axis=0)
+    return x[:2] / x[2]
+
+
+def detect_aruco(
+    gray: NDArray[np.uint8],
+    dictionary: str = "DICT_4X4_50",
+    mask: NDArray[np.bool_] | None = None,
+    min_side_px: float = 12.0,
+    subpix_window: int = 5,
+) -> list[TargetDetection]:
+    """Detect ArUco markers in a gray image, corners refined to sub-pixel.
+
+    Parameters
+    ----------
+    gray
+        8-bit gray image.
+    dictionary
+        OpenCV dictionary name.
+    mask
+        Optional boolean mask (True = usable); markers with a corner outside are dropped.
+    min_side_px
+        Markers smaller than this are dropped (their corners are too uncertain).
+    subpix_window
+        Half-size of the ``cornerSubPix`` window (px), capped by the marker size.
+
+    Returns
+    -------
+    list of TargetDetection
+        One per marker id; a marker id seen twice in one image is dropped
+        (ambiguous).
+    """
+    if gray.ndim != 2:
+        gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+    params = cv2.aruco.DetectorParameters()
+    # Sub-pixel refinement is done below with cornerSubPix on the full image.
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    detector = cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+    corners, ids, _ = detector.detectMarkers(gray)
+    if ids is None or len(ids) == 0:
+        return []
+    ids = ids.reshape(-1)
+    counts = {int(i): int(np.sum(ids == i)) for i in ids}
+    out: list[TargetDetection] = []
+    h, w = gray.shape
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01)
+    for quad, mid in zip(corners, ids):
+        if counts[int(mid)] != 1:
+            continue
+        c = np.asarray(quad, dtype=np.float32).reshape(4, 2)
+        side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+        if side < min_side_px:
+            continue
+        # The window must stay well inside the marker's black border (1/6 of its side for 4x4 + border).
+        win = int(max(2, min(subpix_window, side / 8)))
+        refined = cv2.cornerSubPix(gray, c.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), criteria).reshape(4, 2)
+        if np.max(np.linalg.norm(refined - c, axis=1)) > win:
+            refined = c  # refinement ran off: keep the detector's corners
+        r = refined.astype(np.float64)
+        if np.any(r[:, 0] < 0) or np.any(r[:, 1] < 0) or np.any(r[:, 0] > w - 1) or np.any(r[:, 1] > h - 1):
+            continue
+        if mask is not None:
+            xi = np.clip(np.rint(r[:, 0]).astype(int), 0, w - 1)
+            yi = np.clip(np.rint(r[:, 1]).astype(int), 0, h - 1)
+            if not np.all(mask[yi, xi]):
+                continue
+        out.append(TargetDetection(int(mid), r, diagonal_intersection(r), side))
+    return out

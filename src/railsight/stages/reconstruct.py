@@ -1,0 +1,684 @@
+"""The ``reconstruct`` stage: SfM of the key frames (pycolmap, CPU), GNSS pose priors, GCP georeferencing.
+
+Reads ``keyframes/`` (images, masks, keyframes.csv with each key frame's GNSS
+camera position, keyframes.json with the pinhole camera of the undistorted
+images), ``inputs.gcps`` (survey CSV: ``gcp`` points control the model,
+``check`` points only measure it) and ``inputs.gcp_list`` (ODM
+``gcp_list.txt``: hand-picked image observations in key-frame pixels).
+Writes ``reconstruction/``:
+
+``sparse/0`` (``sparse/1`` ... for further partial models)
+    COLMAP binary model (cameras.bin, images.bin, points3D.bin, ...) in
+    *local* coordinates: project CRS minus ``georef.json``'s ``origin``.
+``sparse.ply``
+    The points of all models in absolute project-CRS coordinates (double).
+``georef.json``
+    ``crs``, ``origin``, the GNSS alignment and the GCP similarity
+    (model → local CRS), GCP residuals, GCP observations used.
+``summary.json``
+    ``registered``, ``total``, ``reprojection_px``, ``gcp_rmse_m``,
+    ``checkpoint_rmse_m``, ``seconds`` (DESIGN.md) and more.
+``checkpoints.csv``
+    ``id, dE, dN, dh`` (model minus survey) per check point seen twice or more.
+``unregistered.txt``
+    Key frames no model registered.
+
+How:
+
+1. SIFT features (pycolmap) on the key frames with their masks; one shared
+   PINHOLE camera from keyframes.json (raw frames: SIMPLE_RADIAL), held fixed
+   unless ``reconstruct.refine_intrinsics``.
+2. Sequential matching (each key frame with the next few: a forward-moving
+   camera sees the same ground only in its neighbours) plus spatial matching
+   of GNSS-near key frames (pose priors in the database).
+3. Incremental mapping with the GNSS positions as pose priors (local
+   Cartesian, robust loss); the initial pair may be almost pure forward
+   motion, so COLMAP's forward-motion and triangulation-angle limits for the
+   initial pair are relaxed.
+4. Each model is aligned to its GNSS positions by a robust similarity, so all
+   partial models share one frame (that is the merge: they are written side
+   by side in the same coordinates, not fused into one track graph).
+5. ArUco targets detected in the key frames (and ODM observations) are
+   triangulated (DLT + robust refinement); a robust similarity maps them to
+   the surveyed GCPs; then a bundle adjustment with the GCPs as fixed
+   control points (their image observations as extra reprojection terms)
+   lets the control correct the model's bending.
+6. Check points are triangulated in the final model and compared to the survey.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import ReconstructSettings, Settings
+from railsight.core.georef import Similarity, fit_similarity_robust, triangulate_point
+from railsight.errors import InputError, ProcessingError, ProjectError
+from railsight.io.atomic import atomic_dir
+from railsight.io.colmap_model import read_keyframes_csv, write_ply
+from railsight.pipeline import Progress, Stage, StageResult
+from railsight.project import Project
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CHECKPOINT_COLUMNS", "STAGE", "run"]
+
+CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh")
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class _KeyFrames:
+    names: list[str]
+    local: NDArray[np.float64]  # (N, 3) GNSS camera positions minus origin; NaN where unknown
+    origin: NDArray[np.float64]
+    camera: dict[str, Any]
+    undistorted: bool
+
+
+def _read_keyframes(project: Project, cfg: ReconstructSettings) -> _KeyFrames:
+    kf_dir = project.stage_dir("keyframes")
+    meta_path = kf_dir / "keyframes.json"
+    if not meta_path.is_file():
+        raise ProjectError(f"{meta_path}: missing", hint="run 'railsight keyframes' first")
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    rows = read_keyframes_csv(kf_dir / "keyframes.csv")
+    if len(rows) < cfg.min_keyframes:
+        raise ProcessingError(
+            f"only {len(rows)} key frame(s) in {kf_dir / 'keyframes.csv'}; a reconstruction needs at least {cfg.min_keyframes}",
+            hint="use a longer video or a higher keyframes.overlap",
+        )
+    names, enh = [], []
+    for r in rows:
+        names.append(r["image"])
+        try:
+            enh.append([float(r.get("e") or "nan"), float(r.get("n") or "nan"), float(r.get("h") or "nan")])
+        except ValueError:
+            enh.append([math.nan] * 3)
+    missing = [n for n in names if not (kf_dir / n).is_file()]
+    if missing:
+        raise ProjectError(f"key frame image {kf_dir / missing[0]} is missing ({len(missing)} in all)", hint="rerun 'railsight keyframes --force'")
+    xyz = np.asarray(enh, dtype=np.float64)
+    ok = np.all(np.isfinite(xyz), axis=1)
+    if ok.sum() < 3:
+        raise ProcessingError(
+            "fewer than 3 key frames have a GNSS position; the model cannot be georeferenced",
+            hint="run 'railsight ingest' with the GNSS log before 'railsight keyframes'",
+        )
+    # A whole-metre origin keeps local coordinates small (float64 precision, solver scaling) and readable.
+    origin = np.round(np.median(xyz[ok], axis=0))
+    return _KeyFrames(names, xyz - origin, origin, dict(meta["camera"]), bool(meta.get("undistorted", True)))
+
+
+# --------------------------------------------------------------------------- pycolmap steps
+
+
+def _mask_dir(kf_dir: Path, names: list[str], work: Path) -> Path:
+    """COLMAP wants ``<mask_path>/<image name>.png``; the key-frame masks are ``masks/<basename>.png``."""
+    out = work / "masks"
+    for name in names:
+        src = kf_dir / "masks" / (Path(name).name + ".png")
+        if not src.is_file():
+            continue
+        dst = out / (name + ".png")
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.symlink(src.resolve(), dst)
+        except OSError:
+            shutil.copyfile(src, dst)
+    return out
+
+
+def _features_and_matches(db_path: Path, kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, work: Path) -> None:
+    import pycolmap
+
+    cam = kfs.camera
+    reader = pycolmap.ImageReaderOptions()
+    if kfs.undistorted:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{cam['fx']},{cam['fy']},{cam['cx']},{cam['cy']}"
+    else:
+        reader.camera_model = "SIMPLE_RADIAL"
+        reader.camera_params = f"{cam['fx']},{cam['cx']},{cam['cy']},0"
+    reader.mask_path = str(_mask_dir(kf_dir, kfs.names, work))
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.max_image_size = cfg.max_image_size
+    ext.num_threads = cfg.num_threads
+    ext.sift.max_num_features = cfg.max_features
+    pycolmap.extract_features(
+        db_path, kf_dir, image_names=kfs.names, camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu,
+    )
+    # Pose priors: GNSS camera centres in local Cartesian coordinates (never raw UTM).
+    cov = np.diag([cfg.prior_sigma_m**2] * 3)
+    index = {n: i for i, n in enumerate(kfs.names)}
+    with pycolmap.Database.open(db_path) as db:
+        for img in db.read_all_images():
+            p = kfs.local[index[img.name]]
+            if not np.all(np.isfinite(p)):
+                continue
+            prior = pycolmap.PosePrior(
+                corr_data_id=img.data_id, position=p, position_covariance=cov,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
+            )
+            db.write_pose_prior(prior)
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = cfg.num_threads
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = cfg.seed if cfg.seed >= 0 else -1
+    seq = pycolmap.SequentialPairingOptions(overlap=cfg.sequential_overlap, quadratic_overlap=False)
+    pycolmap.match_sequential(db_path, matching_options=match, pairing_options=seq, verification_options=verify, device=pycolmap.Device.cpu)
+    if cfg.gnss_pair_radius_m > 0:
+        spatial = pycolmap.SpatialPairingOptions(ignore_z=False, max_distance=cfg.gnss_pair_radius_m, max_num_neighbors=cfg.sequential_overlap + 2)
+        pycolmap.match_spatial(db_path, matching_options=match, pairing_options=spatial, verification_options=verify, device=pycolmap.Device.cpu)
+
+
+def _map(db_path: Path, kf_dir: Path, out: Path, cfg: ReconstructSettings) -> list[Any]:
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.use_prior_position = cfg.mapper_pose_priors
+    opts.use_robust_loss_on_prior_position = True
+    opts.ba_refine_focal_length = cfg.refine_intrinsics
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = cfg.refine_intrinsics
+    opts.mapper.abs_pose_refine_focal_length = cfg.refine_intrinsics
+    opts.mapper.abs_pose_refine_extra_params = cfg.refine_intrinsics
+    # A locomotive camera moves along its optical axis: the default initial-pair
+    # tests (forward motion <= 0.95, triangulation angle >= 16 deg) reject every pair.
+    opts.mapper.init_max_forward_motion = 0.995
+    opts.mapper.init_min_tri_angle = 4.0
+    opts.mapper.init_min_num_inliers = 50
+    opts.min_model_size = 3
+    # Speed: the GNSS priors keep the model in shape, so fewer BA iterations and
+    # rarer global BAs cost little accuracy (a final global BA always runs).
+    opts.ba_local_max_num_iterations = 25
+    opts.ba_global_max_num_iterations = 30
+    opts.ba_global_max_refinements = 2
+    opts.ba_global_frames_ratio = 1.3
+    opts.ba_global_points_ratio = 1.3
+    opts.num_threads = cfg.num_threads
+    if cfg.seed >= 0:
+        opts.random_seed = cfg.seed
+        opts.mapper.random_seed = cfg.seed
+    out.mkdir(parents=True, exist_ok=True)
+    models = pycolmap.incremental_mapping(db_path, kf_dir, out, opts)
+    recs = [models[k] for k in sorted(models)]
+    return sorted(recs, key=lambda r: -r.num_reg_images())
+
+
+def _to_sim3d(t: Similarity) -> Any:
+    import pycolmap
+
+    return pycolmap.Sim3d(float(t.scale), pycolmap.Rotation3d(np.asarray(t.rotation, dtype=np.float64)), np.asarray(t.translation, dtype=np.float64))
+
+
+def _centres(rec: Any) -> dict[str, NDArray[np.float64]]:
+    return {img.name: np.asarray(img.projection_center(), dtype=np.float64) for img in rec.images.values() if img.has_pose}
+
+
+def _align_to_gnss(rec: Any, kfs: _KeyFrames, cfg: ReconstructSettings) -> tuple[Similarity | None, float]:
+    """Similarity of the model onto its GNSS camera positions (a no-op when the mapper already used the priors)."""
+    index = {n: i for i, n in enumerate(kfs.names)}
+    src, dst = [], []
+    for name, c in _centres(rec).items():
+        p = kfs.local[index[name]]
+        if np.all(np.isfinite(p)):
+            src.append(c)
+            dst.append(p)
+    if len(src) < 3:
+        return None, math.nan
+    try:
+        fit = fit_similarity_robust(np.asarray(src), np.asarray(dst), threshold=max(10 * cfg.prior_sigma_m, 0.5), seed=max(cfg.seed, 0))
+    except ValueError:
+        return None, math.nan  # collinear centres: no rotation about the track axis from GNSS alone
+    rec.transform(_to_sim3d(fit.transform))
+    # Camera centres along a railway are nearly collinear, so the fit leaves the
+    # rotation about the track axis undetermined: level it with the cameras'
+    # image-down axes, which point downwards (the camera is mounted without roll).
+    level = _level_about_track(rec)
+    rec.transform(_to_sim3d(level))
+    total = level.compose(fit.transform)
+    res = np.asarray(dst) - total.apply(np.asarray(src))
+    res = res[fit.inliers]
+    return total, float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
+
+
+def _level_about_track(rec: Any) -> Similarity:
+    """Rotation about the track axis (through the centroid) that turns the cameras' mean image-down axis to world down."""
+    centres, downs = [], []
+    for img in rec.images.values():
+        if img.has_pose:
+            m = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
+            centres.append(np.asarray(img.projection_center(), dtype=np.float64))
+            downs.append(m[1, :3])  # the camera's +y axis (image down) in world coordinates
+    c = np.asarray(centres)
+    centroid = c.mean(axis=0)
+    _, _, vt = np.linalg.svd(c - centroid)
+    axis = vt[0] / np.linalg.norm(vt[0])
+    down = np.mean(downs, axis=0)
+    a = down - axis * (axis @ down)
+    b = np.array([0.0, 0.0, -1.0]) - axis * axis[2] * -1.0
+    if np.linalg.norm(a) < 1e-6 or np.linalg.norm(b) < 1e-6:
+        return Similarity()
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    angle = math.atan2(float(axis @ np.cross(a, b)), float(a @ b))
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec(axis * angle).as_matrix()
+    return Similarity(1.0, r, centroid - r @ centroid)
+
+
+# --------------------------------------------------------------------------- ground control
+
+
+@dataclass
+class _Obs:
+    model: int
+    image_id: int
+    name: str
+    uv: NDArray[np.float64]
+    source: str  # "aruco" or "gcp_list"
+
+
+@dataclass
+class _Control:
+    ids: list[str]
+    local: dict[str, NDArray[np.float64]]  # survey coordinates minus origin
+    kind: dict[str, str]
+    obs: dict[str, list[_Obs]] = field(default_factory=dict)
+    ignored_far: list[str] = field(default_factory=list)
+
+
+def _read_control(project: Project, settings: Settings, kfs: _KeyFrames) -> _Control | None:
+    from railsight.io.survey import read_survey_csv
+
+    cfg = settings.reconstruct
+    path = settings.inputs.gcps
+    if not path:
+        return None
+    pts = read_survey_csv(project.resolve(path))
+    pts = pts.of_kind("gcp", "check")
+    if len(pts) == 0:
+        return None
+    xyz = pts.xyz() - kfs.origin
+    track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
+    d = np.min(np.linalg.norm(xyz[:, None, :2] - track[None, :, :2], axis=2), axis=1)
+    if np.all(d > cfg.max_gnss_offset_m):
+        raise InputError(
+            f"{project.resolve(path)}: the control points lie {np.min(d) / 1000:.1f} km or more from the GNSS track",
+            hint=f"the survey is probably in another CRS than the project's {settings.project.crs}; convert it or fix project.crs",
+        )
+    ctl = _Control([], {}, {})
+    for i, pid in enumerate(pts.id.tolist()):
+        if d[i] > cfg.gcp_max_distance_m:
+            ctl.ignored_far.append(pid)
+            continue
+        ctl.ids.append(pid)
+        ctl.local[pid] = xyz[i]
+        ctl.kind[pid] = str(pts.kind[i])
+    return ctl
+
+
+def _read_gcp_list(project: Project, settings: Settings, kfs: _KeyFrames, ctl: _Control | None) -> list[tuple[str, str, NDArray[np.float64], NDArray[np.float64]]]:
+    """ODM observations as (gcp id, image name, uv, local xyz); image names must be key frames."""
+    from pyproj import CRS, Transformer
+
+    from railsight.io.survey import read_odm_gcp_list
+
+    if not settings.inputs.gcp_list:
+        return []
+    path = project.resolve(settings.inputs.gcp_list)
+    obs = read_odm_gcp_list(path)
+    by_base = {Path(n).name: n for n in kfs.names}
+    known = set(kfs.names)
+    out = []
+    x, y, z = np.asarray(obs.geo_x), np.asarray(obs.geo_y), np.asarray(obs.geo_z)
+    if CRS.from_user_input(obs.crs) != CRS.from_user_input(settings.project.crs):
+        tr = Transformer.from_crs(obs.crs, settings.project.crs, always_xy=True)
+        x, y = tr.transform(x, y)
+    bad = []
+    for i in range(len(obs)):
+        name = str(obs.image[i])
+        image = name if name in known else by_base.get(Path(name).name)
+        if image is None:
+            bad.append(name)
+            continue
+        gid = str(obs.gcp_name[i]) or f"gcp_list_{x[i]:.3f}_{y[i]:.3f}"
+        local = np.array([x[i], y[i], z[i]]) - kfs.origin
+        out.append((gid, image, np.array([float(obs.im_x[i]), float(obs.im_y[i])]), local))
+    if bad:
+        raise InputError(
+            f"{path}: names {len(set(bad))} image(s) that are not key frames, e.g. {sorted(set(bad))[0]!r}",
+            hint="gcp_list.txt must name images of keyframes/images (pixels of the undistorted key frames)",
+        )
+    return out
+
+
+def _detect_targets(kf_dir: Path, models: list[Any], settings: Settings, progress: Progress) -> list[tuple[str, _Obs]]:
+    import cv2
+
+    from railsight.core.targets import detect_aruco
+
+    spec = settings.inputs.gcp_targets
+    if spec.type != "aruco":
+        return []
+    found: list[tuple[str, _Obs]] = []
+    items = [(m, img) for m, rec in enumerate(models) for img in rec.images.values() if img.has_pose]
+    progress.start(len(items), "detecting targets")
+    for m, img in items:
+        gray = cv2.imread(str(kf_dir / img.name), cv2.IMREAD_GRAYSCALE)
+        mask_img = cv2.imread(str(kf_dir / "masks" / (Path(img.name).name + ".png")), cv2.IMREAD_GRAYSCALE)
+        mask = mask_img > 127 if mask_img is not None and gray is not None and mask_img.shape == gray.shape else None
+        if gray is not None:
+            for det in detect_aruco(gray, spec.dictionary, mask=mask):
+                found.append((str(det.id), _Obs(m, img.image_id, img.name, det.center, "aruco")))
+        progress.advance()
+    return found
+
+
+def _camera_arrays(rec: Any, image_id: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    img = rec.images[image_id]
+    k = np.asarray(rec.cameras[img.camera_id].calibration_matrix(), dtype=np.float64)
+    m = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
+    return k, m[:, :3], m[:, 3]
+
+
+def _triangulate(models: list[Any], obs: list[_Obs], max_px: float) -> tuple[NDArray[np.float64] | None, float, int]:
+    if len(obs) < 2:
+        return None, math.nan, len(obs)
+    ks, rs, ts = [], [], []
+    for o in obs:
+        k, r, t = _camera_arrays(models[o.model], o.image_id)
+        ks.append(k)
+        rs.append(r)
+        ts.append(t)
+    tri = triangulate_point(ks, rs, ts, np.asarray([o.uv for o in obs]), max_error_px=max_px)
+    if tri is None:
+        return None, math.nan, len(obs)
+    return tri.xyz, tri.rms_px, int(tri.inliers.sum())
+
+
+def _gcp_bundle_adjustment(models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], cfg: ReconstructSettings) -> dict[str, Any]:
+    """Bundle adjustment with GCPs as constant 3-D points observed in the images (extra reprojection terms)."""
+    import pycolmap
+
+    report: dict[str, Any] = {}
+    for m, rec in enumerate(models):
+        added: list[int] = []
+        for gid, xyz in control.items():
+            elems = []
+            for o in obs.get(gid, []):
+                if o.model != m:
+                    continue
+                img = rec.images[o.image_id]
+                pts = list(img.points2D)
+                pts.append(pycolmap.Point2D(o.uv))
+                img.points2D = pycolmap.Point2DList(pts)
+                elems.append(pycolmap.TrackElement(o.image_id, len(pts) - 1))
+            if len(elems) >= 2:
+                added.append(rec.add_point3D(np.asarray(xyz, dtype=np.float64), pycolmap.Track(elems)))
+        if len(added) < 2:
+            report[str(m)] = {"skipped": f"{len(added)} GCP(s) seen twice or more in this model"}
+            for pid in added:
+                rec.delete_point3D(pid)
+            continue
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = cfg.refine_intrinsics
+        opts.refine_principal_point = False
+        opts.refine_extra_params = cfg.refine_intrinsics
+        opts.print_summary = False
+        opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        opts.ceres.loss_function_scale = 1.0
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        for pid in added:
+            config.add_constant_point(pid)
+        if not cfg.refine_intrinsics:
+            for cam_id in rec.cameras:
+                config.set_constant_cam_intrinsics(cam_id)
+        # The constant control points fix datum and scale; no other gauge constraint.
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)
+        adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+        summary = adjuster.solve()
+        for pid in added:
+            rec.delete_point3D(pid)
+        report[str(m)] = {"control_points": len(added), "summary": str(getattr(summary, "termination_type", ""))}
+    return report
+
+
+# --------------------------------------------------------------------------- run
+
+
+def _rms(v: NDArray[np.float64]) -> float:
+    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), 5)
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Reconstruct and georeference the key frames; see the module docstring."""
+    import pycolmap
+
+    started = time.time()
+    cfg = settings.reconstruct
+    warnings: list[str] = []
+    kf_dir = project.stage_dir("keyframes")
+    kfs = _read_keyframes(project, cfg)
+    ctl = _read_control(project, settings, kfs)
+    odm = _read_gcp_list(project, settings, kfs, ctl)
+    if ctl is not None and ctl.ignored_far:
+        warnings.append(
+            f"{len(ctl.ignored_far)} control point(s) lie more than {cfg.gcp_max_distance_m:g} m from the GNSS track and were ignored: "
+            + ", ".join(ctl.ignored_far[:10])
+        )
+    if cfg.seed >= 0:
+        pycolmap.set_random_seed(cfg.seed)
+    out_dir = project.stage_dir("reconstruction")
+    with atomic_dir(out_dir) as tmp:
+        work = tmp / "work"
+        work.mkdir()
+        db_path = work / "database.db"
+        progress.start(None, "features and matching")
+        t0 = time.time()
+        _features_and_matches(db_path, kf_dir, kfs, cfg, work)
+        t_match = time.time() - t0
+        progress.start(None, "incremental mapping")
+        t0 = time.time()
+        models = _map(db_path, kf_dir, work / "mapper", cfg)
+        t_map = time.time() - t0
+        if not models:
+            raise ProcessingError(
+                f"no model could be built from the {len(kfs.names)} key frames (too few matches between them)",
+                hint="check the key-frame overlap (keyframes.overlap) and the masks",
+            )
+        gnss_fits = []
+        for rec in models:
+            t, rms = _align_to_gnss(rec, kfs, cfg)
+            gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": _num(rms), "registered": rec.num_reg_images()})
+        registered = sorted({img.name for rec in models for img in rec.images.values() if img.has_pose})
+        unregistered = [n for n in kfs.names if n not in set(registered)]
+        if len(models) > 1:
+            warnings.append(
+                f"{len(models)} partial models (sizes {', '.join(str(r.num_reg_images()) for r in models)}); "
+                "each is tied to the GNSS track in the same local frame and written as sparse/<i>"
+            )
+        if unregistered:
+            warnings.append(f"{len(unregistered)} of {len(kfs.names)} key frames not registered: " + ", ".join(unregistered[:10]))
+
+        # Ground control.
+        gcp_report: dict[str, Any] = {"detected": {}, "similarity": None, "residuals": {}, "bundle_adjustment": None}
+        check_rows: list[tuple[str, float, float, float]] = []
+        gcp_rmse = math.nan
+        control_local: dict[str, NDArray[np.float64]] = {}
+        kind: dict[str, str] = {}
+        obs: dict[str, list[_Obs]] = {}
+        if ctl is not None:
+            control_local.update(ctl.local)
+            kind.update(ctl.kind)
+        if ctl is not None or odm:
+            t0 = time.time()
+            name_to_obs = {img.name: (m, img.image_id) for m, rec in enumerate(models) for img in rec.images.values() if img.has_pose}
+            for gid, o in _detect_targets(kf_dir, models, settings, progress):
+                if gid in control_local:
+                    obs.setdefault(gid, []).append(o)
+            for gid, image, uv, local in odm:
+                if image not in name_to_obs:
+                    continue
+                control_local.setdefault(gid, local)
+                kind.setdefault(gid, "gcp")
+                m, iid = name_to_obs[image]
+                obs.setdefault(gid, []).append(_Obs(m, iid, image, uv, "gcp_list"))
+            gcp_report["detected"] = {gid: len(v) for gid, v in sorted(obs.items())}
+            gcp_ids = [g for g in control_local if kind.get(g) == "gcp"]
+            src, dst, used = [], [], []
+            for gid in gcp_ids:
+                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
+                if xyz is not None:
+                    src.append(xyz)
+                    dst.append(control_local[gid])
+                    used.append(gid)
+            inlier_ids: list[str] = list(used)
+            if len(used) >= 3:
+                try:
+                    fit = fit_similarity_robust(np.asarray(src), np.asarray(dst), threshold=cfg.gcp_ransac_m, seed=max(cfg.seed, 0))
+                except ValueError:
+                    fit = None
+                    warnings.append("the triangulated GCPs are collinear; the model keeps its GNSS georeferencing")
+                if fit is not None:
+                    sim = _to_sim3d(fit.transform)
+                    for rec in models:
+                        rec.transform(sim)
+                    outliers = [g for g, ok in zip(used, fit.inliers) if not ok]
+                    if outliers:
+                        warnings.append(f"GCP(s) {', '.join(outliers)} disagree with the others by more than {cfg.gcp_ransac_m:g} m and were left out")
+                    gcp_report["similarity"] = {**fit.transform.to_dict(), "inliers": [g for g, ok in zip(used, fit.inliers) if ok], "outliers": outliers}
+                    inlier_ids = [g for g, ok in zip(used, fit.inliers) if ok]
+            elif ctl is not None:
+                warnings.append(f"only {len(used)} GCP(s) seen in two or more registered key frames: no GCP similarity, the GNSS georeferencing stays")
+            # Two GCPs suffice for the BA: the GNSS alignment already fixed the datum, the GCPs then correct it locally.
+            if cfg.gcp_bundle_adjustment and len(inlier_ids) >= 2:
+                progress.start(None, "bundle adjustment with GCPs")
+                try:
+                    gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(
+                        models, {g: control_local[g] for g in inlier_ids}, obs, cfg
+                    )
+                except ValueError as exc:
+                    # pycolmap 4.2 refuses new points2D on an image that has some; see the report.
+                    warnings.append(f"GCP bundle adjustment skipped: {exc}")
+            # GCP residuals after everything: re-triangulate in the final model.
+            res = []
+            for gid in inlier_ids:
+                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
+                if xyz is not None:
+                    d = xyz - control_local[gid]
+                    res.append(d)
+                    gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px)}
+            gcp_rmse = _rms(np.asarray(res)) if res else math.nan
+            for gid in sorted(g for g in control_local if kind.get(g) == "check"):
+                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
+                if xyz is not None:
+                    d = xyz - control_local[gid]
+                    check_rows.append((gid, float(d[0]), float(d[1]), float(d[2])))
+            gcp_report["seconds"] = round(time.time() - t0, 3)
+        check_rmse = _rms(np.asarray([r[1:] for r in check_rows])) if check_rows else math.nan
+
+        # Outputs.
+        sparse = tmp / "sparse"
+        for m, rec in enumerate(models):
+            d = sparse / str(m)
+            d.mkdir(parents=True)
+            rec.write_binary(str(d))
+        xyz_all, rgb_all = [], []
+        for rec in models:
+            for p in rec.points3D.values():
+                xyz_all.append(p.xyz)
+                rgb_all.append(p.color)
+        xyz_abs = (np.asarray(xyz_all, dtype=np.float64).reshape(-1, 3) + kfs.origin) if xyz_all else np.zeros((0, 3))
+        write_ply(tmp / "sparse.ply", xyz_abs, np.asarray(rgb_all, dtype=np.uint8).reshape(-1, 3),
+                  comments=[f"crs {settings.project.crs}", "coordinates absolute (origin already added)"])
+        reproj = [rec.compute_mean_reprojection_error() for rec in models]
+        weights = [rec.compute_num_observations() for rec in models]
+        reprojection_px = float(np.average(reproj, weights=weights)) if sum(weights) else math.nan
+        gnss_res = []
+        index = {n: i for i, n in enumerate(kfs.names)}
+        for rec in models:
+            for name, c in _centres(rec).items():
+                p = kfs.local[index[name]]
+                if np.all(np.isfinite(p)):
+                    gnss_res.append(c - p)
+        georef = {
+            "crs": settings.project.crs,
+            "origin": kfs.origin.tolist(),
+            "model_coordinates": "local: project CRS minus origin (metres)",
+            "gnss_alignment": gnss_fits,
+            "gcp": gcp_report,
+            "transform": gcp_report["similarity"] or (gnss_fits[0]["transform"] if gnss_fits else None),
+            "residuals": gcp_report["residuals"],
+            "georeferenced_by": "gcp" if gcp_report["similarity"] else ("gnss+gcp_ba" if gcp_report["bundle_adjustment"] else "gnss"),
+        }
+        (tmp / "georef.json").write_text(json.dumps(georef, indent=2, default=float) + "\n", encoding="utf-8")
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(CHECKPOINT_COLUMNS)
+        for gid, de, dn, dh in check_rows:
+            w.writerow([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}"])
+        (tmp / "checkpoints.csv").write_text(buf.getvalue(), encoding="utf-8")
+        (tmp / "unregistered.txt").write_text("".join(f"{n}\n" for n in unregistered), encoding="utf-8")
+        seconds = time.time() - started
+        summary = {
+            "registered": len(registered),
+            "total": len(kfs.names),
+            "registered_fraction": round(len(registered) / len(kfs.names), 4),
+            "models": [r.num_reg_images() for r in models],
+            "points": int(sum(r.num_points3D() for r in models)),
+            "reprojection_px": _num(reprojection_px),
+            "gcp_rmse_m": _num(gcp_rmse),
+            "gcps_used": len(gcp_report["residuals"]),
+            "checkpoint_rmse_m": _num(check_rmse),
+            "checkpoints": len(check_rows),
+            "gnss_rmse_m": _num(_rms(np.asarray(gnss_res))),
+            "georeferenced_by": georef["georeferenced_by"],
+            "seconds": round(seconds, 3),
+            "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
+            "timings": {"features_matching_s": round(t_match, 3), "mapping_s": round(t_map, 3)},
+        }
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        shutil.rmtree(work, ignore_errors=True)
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    paths = []
+    for p in (settings.inputs.gcps, settings.inputs.gcp_list):
+        if p:
+            paths.append(project.resolve(p))
+    return paths
+
+
+STAGE = Stage(
+    name="reconstruct",
+    folder="reconstruction",
+    section="reconstruct",
+    after=("keyframes",),
+    inputs=_inputs,
+    run=run,
+)

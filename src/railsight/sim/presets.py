@@ -96,7 +96,7 @@ class CampaignSpec:
 
 PRESETS: dict[str, CampaignSpec] = {
     # Short corridor with a curve, so that `make demo` stays quick.
-    "demo": CampaignSpec(preset="demo", length_m=90.0, speed_kph=25.0),
+    "demo": CampaignSpec(preset="demo", length_m=70.0, speed_kph=25.0),
     # The paper's study speeds on a longer corridor (benchmarks).
     "paper-10kph": CampaignSpec(preset="paper-10kph", length_m=400.0, speed_kph=10.0, radius_m=600.0),
     "paper-30kph": CampaignSpec(preset="paper-30kph", length_m=400.0, speed_kph=30.0, radius_m=600.0),

@@ -299,9 +299,11 @@ def demo(
     _print_reports(reports)
     out.print(f"campaign: [bold]{campaign_dir.resolve()}[/bold]")
     out.print(f"project:  [bold]{project_dir.resolve()}[/bold]")
+    from railsight.pipeline import stage_by_name
+
     for rep in reports:
         if rep.outcome == "ran":
-            out.print(f"  {rep.name}: {project.root}")
+            out.print(f"  {rep.name:<12} {project.stage_dir(stage_by_name(rep.name).folder)}")
 
 
 def main() -> None:

@@ -94,7 +94,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the synthetic video")
     parser.add_argument("--workdir", type=Path, default=None, help="keep the inputs here (default: a temp folder)")
-    parser.add_argument("--repeat", type=int, default=3, help="best of N runs of each")
+    parser.add_argument("--repeat", type=int, default=3, help="median of N runs of each")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
@@ -105,8 +105,9 @@ def main() -> None:
         for _ in range(args.repeat):  # interleaved, so that a busy machine hurts both alike
             decodes.append(decode_only(video))
             runs.append(ingest_once(root, video, nmea))
-        decode = min(decodes)
-        ingest = min(r[0] for r in runs)
+        # Medians: the machine is shared and noisy; interleaving makes both sides suffer alike.
+        decode = float(np.median(decodes))
+        ingest = float(np.median([r[0] for r in runs]))
         summary = runs[0][1]
     frames = summary["frames"]
     err_ms = (summary["clock_offset_s"] - T0) * 1000

@@ -136,7 +136,10 @@ class IngestSettings(_Section):
     stop_speed_mps: float = Field(0.5, ge=0, description="below this speed a frame counts as stopped (m/s)")
     clip_speed_tolerance: float = Field(0.15, gt=0, description="a clip ends when the speed leaves +-this fraction of its median")
     min_clip_frames: int = Field(15, ge=1, description="shorter clips are merged into the one before")
-    motion_sample_every: int = Field(1, ge=1, le=30, description="measure image motion on the pair of frames k, k+1 for every n-th k (speed correlation)")
+    motion_sample_every: int = Field(1, ge=1, le=30, description="measure image motion on the pair of frames k, k+1 for every n-th k at least (speed correlation)")
+    motion_max_pairs: int | None = Field(
+        900, ge=20, description="measure at most about this many frame pairs per video (spread evenly; a long video needs no more for the sync); null: no limit"
+    )
     motion_width: int = Field(320, ge=64, description="width of the gray frames used for image motion (px)")
     motion_ground_fraction: float = Field(
         0.45, gt=0.05, le=1.0, description="lower fraction of the image (the ground) where motion is measured"
@@ -188,7 +191,16 @@ class ReconstructSettings(_Section):
     gcp_max_distance_m: float = Field(30.0, gt=0, description="GCPs farther than this from the GNSS track are reported and ignored (m)")
     gcp_ransac_m: float = Field(0.25, gt=0, description="inlier threshold of the robust GCP similarity fit (m)")
     gcp_max_reproj_px: float = Field(4.0, gt=0, description="GCP image observations reprojecting worse than this are dropped (px)")
-    gcp_bundle_adjustment: bool = Field(False, description="bundle-adjust with the GCPs as fixed control points after the similarity fit (experimental)")
+    gcp_bundle_adjustment: bool = Field(
+        True, description="bundle-adjust poses and tie points with the GCPs as fixed control and the GNSS centres as priors (SciPy)"
+    )
+    gcp_sigma_px: float = Field(0.5, gt=0, description="standard deviation of a GCP target's image position in the adjustment (px)")
+    tie_sigma_px: float = Field(1.0, gt=0, description="standard deviation of a tie-point image position in the adjustment (px)")
+    adjust_loss_scale: float = Field(2.0, gt=0, description="robust (Huber) loss scale of the GCP adjustment, in standard deviations")
+    adjust_max_iterations: int = Field(30, ge=1, description="most solver iterations of the GCP adjustment")
+    adjust_max_points: int = Field(
+        0, ge=0, description="tie points in the GCP adjustment (longest tracks first; the rest follow by a points-only BA); 0: all"
+    )
     max_gnss_offset_m: float = Field(1000.0, gt=0, description="a survey farther than this from the GNSS track is in the wrong CRS (error, m)")
     num_threads: int = Field(-1, description="CPU threads for pycolmap (-1: all)")
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")

@@ -71,3 +71,26 @@ def test_correlation_sync_sees_through_shake() -> None:
     r = offset_from_speed_correlation(vt, vs, gt, speed(gt), search=(5.0, 20.0))
     assert abs(r.offset_s - true_offset) < 1.0 / 30.0
     assert 0 < r.sigma_s < 1.0 / 30.0
+
+
+def test_motion_meter_pairs_every_and_deferred_images() -> None:
+    """Every frame given with ``pairs_every=2`` measures pairs (0, 1), (2, 3), ... only; callables are made once."""
+    rng = np.random.default_rng(4)
+    base = _texture(rng, 400, 160, 13.0)
+    calls: list[int] = []
+
+    def frame(j: int):  # type: ignore[no-untyped-def]
+        def make() -> np.ndarray:
+            calls.append(j)
+            m = np.float32([[1, 0, 0], [0, 1, 3.0 * j - 100]])
+            return np.clip(cv2.warpAffine(base, m, (160, 90), flags=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
+
+        return make
+
+    meter = MotionMeter(ground_fraction=0.9, threaded=True, pairs_every=2)
+    for j in range(24):
+        meter.add(j, j / 30.0, frame(j))
+    t, v = meter.result()
+    assert np.allclose(t, (np.arange(0, 24, 2) + 0.5) / 30.0)
+    assert sorted(calls) == list(range(24))
+    assert np.all(np.isfinite(v))

@@ -7,7 +7,7 @@ of a projected CRS); the ingest stage does the file work around them.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -19,6 +19,8 @@ from railsight.core.trajectory import SmoothTrack, apply_lever_arm, group_clips,
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+#: A gray image, or a zero-argument callable that makes it (deferred downscaling).
+GrayLike = NDArray[np.uint8] | Callable[[], NDArray[np.uint8]]
 
 __all__ = [
     "FramePositions", "GroundFlow", "MotionMeter", "chord_heading", "coverage_mask", "flow_scale", "frame_positions", "ground_mask",
@@ -236,6 +238,11 @@ def flow_scale(flows: NDArray[np.floating], shake_components: int = 0, min_point
         basis = [pattern]
         if shake_components > 0 and moving.sum() > 4 * shake_components:
             basis += _shake_patterns(F, s, pattern, moving, shake_components)
+        if len(basis) == 1:
+            # One pattern: the robust fit of every pair at once (a Python loop of
+            # lstsq calls per pair cost more than the optical flow itself).
+            s = _fit_scales(F, valid, pattern, pok, enough, min_points)
+            continue
         for k in np.nonzero(enough)[0]:
             g = valid[k] & pok
             if g.sum() < min_points:
@@ -253,6 +260,37 @@ def flow_scale(flows: NDArray[np.floating], shake_components: int = 0, min_point
             s[k] = coef[0]
     out[:] = s
     return out
+
+
+def _fit_scales(
+    F: FloatArray, valid: BoolArray, pattern: FloatArray, pok: BoolArray, enough: BoolArray, min_points: int
+) -> FloatArray:
+    """Robust (Tukey, 4 rounds) factor of each pair's flow on one pattern, all pairs at once.
+
+    The same estimate as a weighted ``lstsq`` per pair with one basis column:
+    ``scale = sum(w f.b) / sum(w b.b)`` over the pair's usable points, the
+    weights from the L1 residual of each point scaled by the pair's median.
+    """
+    n = F.shape[0]
+    g = valid & pok[None, :] & enough[:, None]  # (pairs, points)
+    use = g.sum(axis=1) >= min_points
+    b = np.where(pok[:, None], pattern, 0.0)[None]  # (1, points, 2)
+    f = np.where(g[..., None], F, 0.0)
+    fb = (f * b).sum(axis=2)  # (pairs, points)
+    bb = np.broadcast_to((b * b).sum(axis=2), fb.shape)
+    w = g.astype(float)
+    coef = np.zeros(n)
+    for _ in range(4):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            coef = (w * fb).sum(axis=1) / (w * bb).sum(axis=1)
+        res = np.abs(f - coef[:, None, None] * b).sum(axis=2)
+        res = np.where(g, res, np.nan)
+        with warnings.catch_warnings():  # pairs without points: NaN median, masked below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(res, axis=1)
+        scale = np.maximum(1.4826 * np.nan_to_num(med), 1e-3)
+        w = np.where(g, np.clip(1.0 - (res / (4.685 * scale[:, None])) ** 2, 0.0, None) ** 2, 0.0)
+    return np.where(use, coef, np.nan)
 
 
 def _shake_patterns(F: FloatArray, s: FloatArray, pattern: FloatArray, moving: BoolArray, count: int) -> list[FloatArray]:
@@ -303,6 +341,20 @@ def visual_speed(
     return meter.result()
 
 
+class _Once:
+    """A deferred gray image made at most once (a frame ends one pair and starts the next)."""
+
+    def __init__(self, make: Callable[[], NDArray[np.uint8]]) -> None:
+        self._make: Callable[[], NDArray[np.uint8]] | None = make
+        self._image: NDArray[np.uint8] | None = None
+
+    def __call__(self) -> NDArray[np.uint8]:
+        if self._image is None:
+            assert self._make is not None
+            self._image, self._make = self._make(), None  # let the decoded frame go
+        return self._image
+
+
 class MotionMeter:
     """Ground motion between consecutive frames, measured as the frames arrive.
 
@@ -323,9 +375,24 @@ class MotionMeter:
         Pixels tracked per pair.
     threaded
         Measure in a worker thread.
+    pairs_every
+        Only frames ``k`` with ``k % pairs_every == 0`` open a pair (with
+        ``scan_video(..., gray_pairs_every=n)``, give the same ``n``: for
+        ``n = 2`` every frame is handed over, but only every second pair is wanted).
+
+    A frame may be given as a zero-argument callable that returns its gray
+    image (``scan_video(..., gray_lazy=True)``): the downscaling then runs in
+    the worker too, off the decoding thread.  At most a few such frames wait
+    at a time, so that undecoded-size frames do not pile up in memory.
     """
 
-    def __init__(self, ground_fraction: float = 0.45, max_points: int = 200, threaded: bool = True) -> None:
+    #: Most measurements queued before ``add`` waits for the worker.
+    MAX_QUEUED = 8
+
+    def __init__(
+        self, ground_fraction: float = 0.45, max_points: int = 200, threaded: bool = True, pairs_every: int = 1
+    ) -> None:
+        self._every = max(1, int(pairs_every))
         self._fraction = ground_fraction
         self._points = max_points
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="motion") if threaded else None
@@ -333,21 +400,27 @@ class MotionMeter:
         self._flow: GroundFlow | None = None
         self._pairs: list[tuple[float, float, Future[NDArray[np.float32]] | NDArray[np.float32]]] = []
 
-    def _measure(self, a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.float32]:
+    def _measure(self, a: GrayLike, b: GrayLike) -> NDArray[np.float32]:
+        a, b = (g() if callable(g) else g for g in (a, b))
         if self._flow is None:
             self._flow = GroundFlow(a, self._fraction, self._points)
         return self._flow.measure(a, b)
 
-    def add(self, index: int, time_s: float, gray: NDArray[np.uint8]) -> None:
+    def add(self, index: int, time_s: float, gray: GrayLike) -> None:
         """Take the next frame given (the signature fits ``scan_video``'s ``on_gray``)."""
-        if self._prev is not None and index == self._prev[0] + 1:
+        if callable(gray) and not isinstance(gray, _Once):
+            gray = _Once(gray)
+        if self._prev is not None and index == self._prev[0] + 1 and self._prev[0] % self._every == 0:
             _, t0, g0 = self._prev
             if self._pool is not None:
                 job: Future[NDArray[np.float32]] | NDArray[np.float32] = self._pool.submit(self._measure, g0, gray)
+                queued = [p[2] for p in self._pairs[-self.MAX_QUEUED - 1 :] if isinstance(p[2], Future) and not p[2].done()]
+                if len(queued) > self.MAX_QUEUED:
+                    queued[0].result()
             else:
                 job = self._measure(g0, gray)
             self._pairs.append((0.5 * (t0 + time_s), time_s - t0, job))
-        self._prev = (index, time_s, gray)
+        self._prev = (index, time_s, gray) if index % self._every == 0 else None
 
     def result(self) -> tuple[FloatArray, FloatArray]:
         """Mid-times of the pairs and image speed (pattern units per second; NaN where unmeasurable)."""

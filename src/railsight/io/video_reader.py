@@ -19,6 +19,7 @@ import logging
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["FrameScan", "VideoFrame", "VideoInfo", "iter_frames", "probe_video", "scan_video"]
+__all__ = ["FrameScan", "VideoFrame", "VideoInfo", "crop_rows", "gray_size", "iter_frames", "probe_video", "scan_video"]
 
 
 @dataclass(frozen=True)
@@ -204,18 +205,34 @@ def gray_size(width: int, height: int, target_width: int) -> tuple[int, int]:
 _LUMA_FIRST = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"})
 
 
-def _small_gray(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
-    """Downscaled gray image of a decoded frame.
+def crop_rows(height: int, gray_height: int, top: float) -> tuple[int, int]:
+    """Rows kept when the top fraction ``top`` of a frame is cut off before downscaling.
+
+    Returns ``(first full-size row, first row of the gray image)``.  The cut
+    falls on a whole output row, so that the kept part of the gray image is
+    the same as the one of the uncropped image (area averaging with an
+    integer factor works on aligned blocks).
+    """
+    if top <= 0:
+        return 0, 0
+    out_row = min(int(top * gray_height), gray_height - 2)
+    return int(round(out_row * height / gray_height)), out_row
+
+
+def _small_gray(frame: Any, size: tuple[int, int], top: float = 0.0) -> NDArray[np.uint8]:
+    """Downscaled gray image of a decoded frame, without its top fraction ``top``.
 
     For YUV frames the luma plane *is* the gray image: area-averaging it with
-    OpenCV costs a fraction of a libswscale conversion of the whole frame.
+    OpenCV costs a fraction of a libswscale conversion of the whole frame, and
+    cutting rows off before the averaging saves their share of it.
     """
+    row, out_row = crop_rows(frame.height, size[1], top)
     if frame.format.name in _LUMA_FIRST:
         plane = frame.planes[0]
-        luma = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
-        return cv2.resize(luma, size, interpolation=cv2.INTER_AREA)
+        luma = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[row : frame.height, : frame.width]
+        return cv2.resize(luma, (size[0], size[1] - out_row), interpolation=cv2.INTER_AREA)
     small = frame.reformat(width=size[0], height=size[1], format="gray")
-    gray = small.to_ndarray()
+    gray = small.to_ndarray()[out_row:]
     return np.ascontiguousarray(gray[:, : size[0]]) if gray.shape[1] != size[0] else gray
 
 
@@ -225,6 +242,8 @@ def iter_frames(
     want_gray: Callable[[int], bool] | None = None,
     threads: bool = True,
     on_error: Callable[[str], None] | None = None,
+    gray_top: float = 0.0,
+    gray_lazy: bool = False,
 ) -> Iterator[VideoFrame]:
     """Decode a video's frames in presentation order with their times.
 
@@ -243,6 +262,14 @@ def iter_frames(
     on_error
         Called with a message when decoding stops early on damaged data; the
         frames decoded up to there have been yielded.  Default: log a warning.
+    gray_top
+        Cut this fraction of the height off the top of the gray images (e.g.
+        the sky, when only the ground is measured): the image is
+        ``gray_size(...)`` less the rows of :func:`crop_rows`, and costs less.
+    gray_lazy
+        Hand out ``gray`` as a zero-argument callable that makes the image
+        (holding the decoded frame until then), so that a consumer can
+        downscale in another thread while decoding goes on.
 
     Yields
     ------
@@ -279,7 +306,10 @@ def iter_frames(
                     start = ts
                 gray = None
                 if size is not None and (want_gray is None or want_gray(index)):
-                    gray = _small_gray(frame, size)
+                    if gray_lazy:
+                        gray = partial(_small_gray, frame, size, gray_top)  # type: ignore[assignment]
+                    else:
+                        gray = _small_gray(frame, size, gray_top)
                 yield VideoFrame(index, ts - start, gray)
                 index += 1
         except (av.FFmpegError, EOFError, OSError) as exc:
@@ -299,6 +329,8 @@ def scan_video(
     on_gray: Callable[[int, float, NDArray[np.uint8]], None] | None = None,
     info: VideoInfo | None = None,
     gray_pairs_every: int | None = None,
+    gray_top: float = 0.0,
+    gray_lazy: bool = False,
 ) -> FrameScan:
     """Decode a whole video: every frame's time, and gray images of every ``gray_every``-th frame.
 
@@ -324,6 +356,11 @@ def scan_video(
         Instead of ``gray_every``: keep pairs of consecutive frames
         ``(0, 1), (n, n + 1), (2n, 2n + 1), ...`` (image motion measured over
         one frame period, every n-th frame); 1: every frame.
+    gray_top
+        Cut this fraction of the height off the top of the gray images (see :func:`iter_frames`).
+    gray_lazy
+        With ``on_gray``: hand it a zero-argument callable that makes the
+        image instead of the image (see :func:`iter_frames`).
 
     Returns
     -------
@@ -346,7 +383,9 @@ def scan_video(
         want = (lambda i: i % n <= 1) if n > 1 else (lambda i: True)
     else:
         want = lambda i: i % every == 0  # noqa: E731
-    for fr in iter_frames(path, gray_width, want, threads, errors.append):
+    if gray_lazy and on_gray is None:
+        raise ValueError("gray_lazy needs on_gray")
+    for fr in iter_frames(path, gray_width, want, threads, errors.append, gray_top, gray_lazy):
         times.append(fr.time_s)
         if fr.gray is not None:
             if on_gray is not None:

@@ -34,6 +34,7 @@ import io
 import logging
 import math
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -51,7 +52,7 @@ from railsight.core.trajectory import (
 from railsight.errors import InputError, ParameterError, ProcessingError
 from railsight.io.atomic import write_json_atomic, write_text_atomic
 from railsight.io.gpkg import line_layer, point_layer, write_gpkg
-from railsight.io.video_reader import FrameScan, scan_video
+from railsight.io.video_reader import FrameScan, VideoInfo, crop_rows, gray_size, scan_video
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -325,6 +326,34 @@ def build_track(gnss: GnssData, cfg: IngestSettings) -> Track:
     InputError
         Fewer than 5 usable fixes.
     """
+    return _clean_fixes(gnss, cfg).result()
+
+
+class _PendingTrack:
+    """The cleaned fixes and, possibly still being computed, the smoothed track."""
+
+    def __init__(self, t_ref: float, fixes: TrackFixes, kept: NDArray[np.bool_], smooth: Future[SmoothTrack] | SmoothTrack) -> None:
+        self._t_ref, self._fixes, self._kept, self._smooth = t_ref, fixes, kept, smooth
+
+    def result(self) -> Track:
+        """The :class:`Track` (waits for the smoothing)."""
+        smooth = self._smooth.result() if isinstance(self._smooth, Future) else self._smooth
+        return Track(self._t_ref, self._fixes, self._kept, smooth)
+
+
+def _smooth(used: TrackFixes, cfg: IngestSettings) -> SmoothTrack:
+    bandwidth = cfg.smoothing_s if cfg.smoothing_s is not None else fast_gcv_bandwidth(used)
+    log.info("track smoothing bandwidth %.3f s", bandwidth)
+    return smooth_track(used, bandwidth_s=bandwidth)
+
+
+def _clean_fixes(gnss: GnssData, cfg: IngestSettings, pool: ThreadPoolExecutor | None = None) -> _PendingTrack:
+    """Check and clean the fixes now (errors come before any decoding); smooth them in ``pool`` if given.
+
+    The smoothing (bandwidth by cross-validation) is the costly part and is
+    not needed before the clock is known, so the stage runs it beside the
+    video decoding, on a core the decoder leaves idle.
+    """
     names = ", ".join(str(s.path) for s in gnss.sources)
     t_ref = math.floor(float(gnss.utc[0])) if len(gnss) else 0.0
     h = gnss.h.copy()
@@ -340,9 +369,41 @@ def build_track(gnss: GnssData, cfg: IngestSettings) -> Track:
     if kept.sum() < 5:
         raise InputError(f"{names}: only {int(kept.sum())} GNSS fixes survive the outlier test", hint="raise ingest.max_accel_mps2 or check the log")
     used = fixes.subset(kept)
-    bandwidth = cfg.smoothing_s if cfg.smoothing_s is not None else fast_gcv_bandwidth(used)
-    log.info("track smoothing bandwidth %.3f s", bandwidth)
-    return Track(t_ref, fixes, kept, smooth_track(used, bandwidth_s=bandwidth))
+    smooth: Future[SmoothTrack] | SmoothTrack = pool.submit(_smooth, used, cfg) if pool is not None else _smooth(used, cfg)
+    return _PendingTrack(t_ref, fixes, kept, smooth)
+
+
+def motion_sampling(info: VideoInfo, cfg: IngestSettings) -> tuple[int, float, float]:
+    """How the image motion of a video is sampled for the speed correlation.
+
+    Returns
+    -------
+    every
+        Measure the pairs of frames ``k, k + 1`` for every ``every``-th ``k``:
+        at least ``motion_sample_every``, and sparse enough that about
+        ``motion_max_pairs`` pairs cover the whole video.  The correlation
+        needs the shape of the speed profile over the video, which a train's
+        inertia keeps smooth over seconds; more pairs than that only cost
+        decoding time (each pair stays one frame period apart: no aliasing
+        on the sleepers, whatever the stride).
+    top
+        Fraction of the frame height cut off above the ground rows before
+        downscaling (a margin of rows is kept for the flow search window).
+    ground_fraction
+        The ground's fraction of the cut image (for :class:`MotionMeter`).
+    """
+    every = max(1, int(cfg.motion_sample_every))
+    frames = info.frame_count
+    if not frames and math.isfinite(info.duration_s) and math.isfinite(info.fps):
+        frames = int(round(info.duration_s * info.fps))
+    if cfg.motion_max_pairs is not None and frames > 0:
+        every = max(every, math.ceil(frames / cfg.motion_max_pairs))
+    gf = float(cfg.motion_ground_fraction)
+    top = max(0.0, 1.0 - gf - 0.06)
+    _, gh = gray_size(info.width, info.height, cfg.motion_width)
+    _, out_row = crop_rows(info.height, gh, top)
+    ground_rows = gh - int(round(gh * (1.0 - gf)))
+    return every, top, min(1.0, ground_rows / (gh - out_row))
 
 
 # ----------------------------------------------------------------------------- sync
@@ -540,31 +601,46 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         _gnss_paths(project, settings), settings.project.crs, cfg.min_fix_quality, cfg.nmea_date,
         cfg.gopro_min_fix, cfg.gopro_max_precision,
     )
-    track = build_track(gnss, cfg)
+    with ThreadPoolExecutor(1, thread_name_prefix="track") as pool:
+        pending = _clean_fixes(gnss, cfg, pool)
+        results = _ingest_videos(videos, gnss, pending, cfg, settings, progress, warnings)
+    return _write_outputs(project, gnss, pending.result(), results, settings, warnings)
+
+
+def _ingest_videos(
+    videos: list[Path], gnss: GnssData, pending: _PendingTrack, cfg: IngestSettings, settings: Settings,
+    progress: Progress, warnings: list[str],
+) -> list[_VideoResult]:
+    """Decode each video, find its clock offset, and place its frames on the track."""
+    from railsight.io.video_reader import probe_video
+
     arm = settings.inputs.lever_arm_m
     lever = (arm.forward, arm.right, arm.up)
-
     results: list[_VideoResult] = []
     next_frame, next_clip = 0, 0
     for path in videos:
-        from railsight.io.video_reader import probe_video
-
         info = probe_video(path)
         clock = gnss.gopro_clock(path)
         if cfg.clock_offset_s is not None:
             clock = ClockOffset(float(cfg.clock_offset_s), float(cfg.clock_offset_sigma_s), "manual")
+        # A known clock (GPSU, manual) needs no image at all: times only.
         need_motion = clock is None
         progress.start(info.frame_count or None, f"decoding {path.name}")
-        meter = MotionMeter(cfg.motion_ground_fraction) if need_motion else None
+        every, top, fraction = motion_sampling(info, cfg)
+        # Downscaling runs in the meter's worker (gray_lazy), beside the decoder.
+        meter = MotionMeter(fraction, pairs_every=every) if need_motion else None
         scan = scan_video(
             path,
             gray_width=cfg.motion_width if need_motion else None,
-            gray_pairs_every=cfg.motion_sample_every,
+            gray_pairs_every=every,
             progress=progress.advance,
             on_gray=meter.add if meter is not None else None,
             info=info,
+            gray_top=top,
+            gray_lazy=meter is not None,
         )
         warnings.extend(scan.warnings)
+        track = pending.result()
         if clock is None:
             assert meter is not None
             vt, vs = meter.result()
@@ -580,7 +656,14 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         if (pos.clip >= 0).any():
             next_clip = int(pos.clip.max()) + 1
         log.info("%s: %d frames, clock offset %.4f ± %.4f s (%s)", path, len(scan), clock.offset_s, clock.sigma_s, clock.method)
+    return results
 
+
+def _write_outputs(
+    project: Project, gnss: GnssData, track: Track, results: list[_VideoResult], settings: Settings, warnings: list[str]
+) -> StageResult:
+    """Check the coverage and write ``frames.csv``, ``trajectory.gpkg`` and ``ingest.json``."""
+    arm = settings.inputs.lever_arm_m
     total = sum(len(r.scan) for r in results)
     ok = sum(int(r.pos.gnss_ok.sum()) for r in results)
     if ok == 0:

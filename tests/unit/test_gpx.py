@@ -8,12 +8,13 @@ from pathlib import Path
 import gpxpy
 import numpy as np
 import pytest
+from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from railsight.core.gnss import GnssFixes
 from railsight.errors import FormatError, RailsightError
 from railsight.io.gpx import parse_iso_utc, read_gpx, write_gpx
-from railsight.core.gnss import GnssFixes
 from railsight.sim.gnss import simulate_gnss
 
 CRS = "EPSG:32636"
@@ -140,20 +141,6 @@ def test_fuzz_random_bytes(tmp_path: Path, data: bytes) -> None:
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(
-    edits=st.lists(
-        st.tuples(st.integers(0, len(_VALID) - 1), st.sampled_from(["del", "ins", "rep"]), st.integers(0, 255)),
-        min_size=1, max_size=6,
-    )
-)
-def test_fuzz_mutated_valid(tmp_path: Path, edits: list[tuple[int, str, int]]) -> None:
-    b = bytearray(_VALID)
-    for pos, op, val in edits:
-        pos = min(pos, len(b) - 1)
-        if op == "del" and len(b) > 1:
-            del b[pos]
-        elif op == "ins":
-            b.insert(pos, val)
-        else:
-            b[pos] = val
-    _check(tmp_path / "m.gpx", bytes(b))
+@given(edits=byte_edits(_VALID, max_size=6))
+def test_fuzz_mutated_valid(tmp_path: Path, edits: list[Edit]) -> None:
+    _check(tmp_path / "m.gpx", apply_edits(_VALID, edits))

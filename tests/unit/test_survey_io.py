@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -19,7 +20,11 @@ from railsight.io.survey import (
     write_odm_gcp_list,
     write_survey_csv,
 )
-from railsight.sim.survey import sample_polyline, simulate_gcp_survey, simulate_rail_survey
+from railsight.sim.survey import (
+    sample_polyline,
+    simulate_gcp_survey,
+    simulate_rail_survey,
+)
 
 
 def test_roundtrip(tmp_path: Path) -> None:
@@ -161,24 +166,12 @@ _VALID_CSV = b"id,e,n,h,kind\n1,500000.1,3500000.2,100.3,gcp\nRL0001,500005.0,35
 @given(
     data=st.one_of(
         st.binary(max_size=400),
-        st.lists(
-            st.tuples(st.integers(0, len(_VALID_CSV) - 1), st.sampled_from(["del", "ins", "rep"]), st.integers(0, 255)),
-            min_size=1, max_size=6,
-        ),
+        byte_edits(_VALID_CSV),
     )
 )
-def test_fuzz_survey_csv(tmp_path: Path, data: bytes | list[tuple[int, str, int]]) -> None:
+def test_fuzz_survey_csv(tmp_path: Path, data: bytes | list[Edit]) -> None:
     if isinstance(data, list):
-        b = bytearray(_VALID_CSV)
-        for pos, op, val in data:
-            pos = min(pos, len(b) - 1)
-            if op == "del" and len(b) > 1:
-                del b[pos]
-            elif op == "ins":
-                b.insert(pos, val)
-            else:
-                b[pos] = val
-        data = bytes(b)
+        data = apply_edits(_VALID_CSV, data)
     p = tmp_path / "gcps.csv"
     p.write_bytes(data)
     try:

@@ -23,14 +23,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from railsight.core.lens import CameraModel, ValidField, distort_normalized, valid_field
+from railsight.core.lens import CameraModel, Intrinsics, ValidField, distort_normalized, valid_field
 from railsight.errors import ParameterError, ProcessingError
 
 FloatArray = NDArray[np.float64]
@@ -44,7 +44,7 @@ INTRINSIC_NAMES: dict[str, tuple[str, ...]] = {
 
 
 @dataclass(frozen=True)
-class FisheyeModel:
+class FisheyeModel(Intrinsics):
     """Intrinsics of OpenCV's fisheye (equidistant + polynomial) model.
 
     A ray at angle ``θ`` off the optical axis lands at normalised distorted
@@ -61,34 +61,14 @@ class FisheyeModel:
         Coefficients of the angle polynomial.
     """
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
     k1: float = 0.0
     k2: float = 0.0
     k3: float = 0.0
     k4: float = 0.0
 
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ParameterError(f"camera size {self.width}x{self.height} must be positive")
-        if not (self.fx > 0 and self.fy > 0):
-            raise ParameterError(f"camera focal lengths fx={self.fx}, fy={self.fy} must be positive")
-
-    def matrix(self) -> FloatArray:
-        """Return the 3×3 calibration matrix K."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
     def dist_coeffs(self) -> FloatArray:
         """Return the coefficients in OpenCV's fisheye order ``(k1, k2, k3, k4)``."""
         return np.array([self.k1, self.k2, self.k3, self.k4])
-
-    def to_dict(self) -> dict[str, float | int]:
-        """Return the fields as a plain dict (camera.json keys)."""
-        return asdict(self)
 
 
 AnyCamera = CameraModel | FisheyeModel

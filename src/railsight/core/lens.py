@@ -26,8 +26,8 @@ FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class CameraModel:
-    """Intrinsics of a frame camera with OpenCV's 5-coefficient distortion.
+class Intrinsics:
+    """Image size, focal lengths and principal point shared by every lens model.
 
     Attributes
     ----------
@@ -35,9 +35,6 @@ class CameraModel:
         Image size in pixels.
     fx, fy, cx, cy
         Focal lengths and principal point in pixels.
-    k1, k2, k3, p1, p2
-        Radial and tangential distortion coefficients (OpenCV order is
-        ``k1, k2, p1, p2, k3``; see :meth:`dist_coeffs`).
     """
 
     width: int
@@ -46,11 +43,6 @@ class CameraModel:
     fy: float
     cx: float
     cy: float
-    k1: float = 0.0
-    k2: float = 0.0
-    k3: float = 0.0
-    p1: float = 0.0
-    p2: float = 0.0
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -61,6 +53,30 @@ class CameraModel:
     def matrix(self) -> FloatArray:
         """Return the 3×3 calibration matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict[str, float | int]:
+        """Return the fields as a plain dict (camera.json keys)."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class CameraModel(Intrinsics):
+    """Intrinsics of a frame camera with OpenCV's 5-coefficient distortion.
+
+    Attributes
+    ----------
+    width, height, fx, fy, cx, cy
+        See :class:`Intrinsics`.
+    k1, k2, k3, p1, p2
+        Radial and tangential distortion coefficients (OpenCV order is
+        ``k1, k2, p1, p2, k3``; see :meth:`dist_coeffs`).
+    """
+
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
 
     def dist_coeffs(self) -> FloatArray:
         """Return distortion coefficients in OpenCV order ``(k1, k2, p1, p2, k3)``."""
@@ -77,10 +93,6 @@ class CameraModel:
             cx=(self.cx + 0.5) * factor - 0.5,
             cy=(self.cy + 0.5) * factor - 0.5,
         )
-
-    def to_dict(self) -> dict[str, float | int]:
-        """Return the fields as a plain dict (camera.json keys)."""
-        return asdict(self)
 
 
 #: The paper's GoPro HERO5 Black calibration (Table 1), 1920×1080.

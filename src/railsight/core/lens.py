@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
+from typing import Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -58,6 +59,24 @@ class Intrinsics:
         """Return the fields as a plain dict (camera.json keys)."""
         return asdict(self)
 
+    def scaled(self, factor: float, factor_y: float | None = None) -> Self:
+        """Return the same lens for images resampled by ``factor`` (e.g. 0.5).
+
+        ``factor_y`` scales the rows differently (default: as the columns).
+        Pixel centres sit at integer coordinates, so the principal point
+        moves by half a pixel on each side of the resampling.
+        """
+        fy_scale = factor if factor_y is None else factor_y
+        return replace(
+            self,
+            width=int(round(self.width * factor)),
+            height=int(round(self.height * fy_scale)),
+            fx=self.fx * factor,
+            fy=self.fy * fy_scale,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * fy_scale - 0.5,
+        )
+
 
 @dataclass(frozen=True)
 class CameraModel(Intrinsics):
@@ -81,19 +100,6 @@ class CameraModel(Intrinsics):
     def dist_coeffs(self) -> FloatArray:
         """Return distortion coefficients in OpenCV order ``(k1, k2, p1, p2, k3)``."""
         return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
-
-    def scaled(self, factor: float) -> CameraModel:
-        """Return the same lens for images resampled by ``factor`` (e.g. 0.5)."""
-        return replace(
-            self,
-            width=int(round(self.width * factor)),
-            height=int(round(self.height * factor)),
-            fx=self.fx * factor,
-            fy=self.fy * factor,
-            cx=(self.cx + 0.5) * factor - 0.5,
-            cy=(self.cy + 0.5) * factor - 0.5,
-        )
-
 
 #: The paper's GoPro HERO5 Black calibration (Table 1), 1920×1080.
 PAPER_HERO5 = CameraModel(

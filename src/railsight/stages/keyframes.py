@@ -310,7 +310,7 @@ def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings
         k_small[0, 2] = (full.matrix[0, 2] + 0.5) * factor - 0.5
         k_small[1, 2] = (full.matrix[1, 2] + 0.5) * (sh / height) - 0.5
         # Maps from the undistorted small image to the distorted small image.
-        scaled = _scaled_lens(camera, sw / width, sh / height)
+        scaled = camera.scaled(sw / width, sh / height)
         small = undistortion_maps(scaled, new_matrix=k_small, size=(sw, sh))
         valid_small = cv2.remap(lit.astype(np.uint8), small.map_x, small.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
         valid_small &= small.valid
@@ -354,20 +354,6 @@ def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings
             cv2.CV_16SC2,
         )
     return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix, fixed)
-
-
-def _scaled_lens(camera: Any, fx_scale: float, fy_scale: float) -> Any:
-    from dataclasses import replace
-
-    return replace(
-        camera,
-        width=int(round(camera.width * fx_scale)),
-        height=int(round(camera.height * fy_scale)),
-        fx=camera.fx * fx_scale,
-        fy=camera.fy * fy_scale,
-        cx=(camera.cx + 0.5) * fx_scale - 0.5,
-        cy=(camera.cy + 0.5) * fy_scale - 0.5,
-    )
 
 
 # --------------------------------------------------------------------------- one video

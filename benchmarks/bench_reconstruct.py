@@ -75,8 +75,9 @@ def main() -> None:
     ap.add_argument("--length-m", type=float, default=60.0)
     ap.add_argument("--scale", type=float, default=1.0)
     args = ap.parse_args()
-    from railsight.pipeline import run_stage, stage_by_name
+    from railsight.pipeline import NullProgress
     from railsight.project import open_project
+    from railsight.stages import reconstruct
 
     if args.project is None:
         root = Path(tempfile.mkdtemp(prefix="bench_reconstruct_"))
@@ -87,7 +88,8 @@ def main() -> None:
         campaign = Path(project.settings().inputs.campaign or project_dir)
     project = open_project(project_dir)
     started = time.perf_counter()
-    report = run_stage(stage_by_name("reconstruct"), project, project.settings(), force=True)
+    # Not in pipeline.STAGE_MODULES yet (the lead decides): call the stage directly.
+    report = reconstruct.run(project, project.settings(), NullProgress())
     seconds = time.perf_counter() - started
     summary = json.loads((project.root / "reconstruction/summary.json").read_text())
     n = summary["total"]

@@ -197,9 +197,9 @@ class ReconstructSettings(_Section):
     gcp_sigma_px: float = Field(0.5, gt=0, description="standard deviation of a GCP target's image position in the adjustment (px)")
     tie_sigma_px: float = Field(1.0, gt=0, description="standard deviation of a tie-point image position in the adjustment (px)")
     adjust_loss_scale: float = Field(2.0, gt=0, description="robust (Huber) loss scale of the GCP adjustment, in standard deviations")
-    adjust_max_iterations: int = Field(30, ge=1, description="most solver iterations of the GCP adjustment")
+    adjust_max_iterations: int = Field(20, ge=1, description="most solver iterations per pass of the GCP adjustment")
     adjust_max_points: int = Field(
-        0, ge=0, description="tie points in the GCP adjustment (longest tracks first; the rest follow by a points-only BA); 0: all"
+        2000, ge=0, description="tie points in the GCP adjustment (longest tracks first; the rest follow by a points-only BA); 0: all"
     )
     max_gnss_offset_m: float = Field(1000.0, gt=0, description="a survey farther than this from the GNSS track is in the wrong CRS (error, m)")
     num_threads: int = Field(-1, description="CPU threads for pycolmap (-1: all)")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from railsight.core.gcp_adjust import adjust_bundle, cam_from_world_from_poses, poses_from_cam_from_world
 from railsight.core.georef import Similarity, fit_similarity_robust, project_points, triangulate_dlt, triangulate_point, umeyama
 
 
@@ -104,3 +105,104 @@ def test_triangulation_drops_a_wrong_observation() -> None:
 def test_triangulation_needs_two_views() -> None:
     ks, rs, ts = _cameras(1)
     assert triangulate_point(ks, rs, ts, np.array([[480.0, 300.0]])) is None
+
+
+# --------------------------------------------------------------------------- GCP-constrained bundle adjustment (core.gcp_adjust)
+
+K_BA = np.array([[500.0, 0.0, 480.0], [0.0, 500.0, 270.0], [0.0, 0.0, 1.0]])
+
+
+def _ba_scene(seed: int = 0, n: int = 12, m: int = 300):
+    """A forward-moving camera 2.5 m above a 6 m wide corridor, looking down the track (as on a locomotive)."""
+    rng = np.random.default_rng(seed)
+    centres = np.column_stack([np.zeros(n), np.arange(n) * 1.5, np.full(n, 2.5)])
+    # Camera axes: x = east, y = image down, z = forward (north) tilted 15° down.
+    tilt = np.radians(15)
+    fwd = np.array([0.0, np.cos(tilt), -np.sin(tilt)])
+    right = np.array([1.0, 0.0, 0.0])
+    down = np.cross(fwd, right)
+    r_wc = np.stack([right, down, fwd])  # rows: camera axes in world → world→camera rotation
+    rots = np.repeat(r_wc[None], n, axis=0)
+    pts = np.column_stack([rng.uniform(-3, 3, m), rng.uniform(3, n * 1.5 + 12, m), rng.uniform(-0.3, 0.5, m)])
+    gcps = np.array([[-2.0, 6.0, 0.0], [2.0, 10.0, 0.0], [-2.0, 14.0, 0.0], [2.0, 19.0, 0.0]])
+    return rng, rots, centres, pts, gcps
+
+
+def _ba_observe(rots, centres, pts, rng, sigma_px):
+    oc, op, uv = [], [], []
+    for i, (r, c) in enumerate(zip(rots, centres)):
+        xc = (pts - c) @ r.T
+        p = xc @ K_BA.T
+        px = p[:, :2] / p[:, 2:3]
+        ok = (xc[:, 2] > 1.0) & (xc[:, 2] < 25) & (px[:, 0] > 0) & (px[:, 0] < 960) & (px[:, 1] > 0) & (px[:, 1] < 540)
+        for j in np.flatnonzero(ok):
+            oc.append(i)
+            op.append(j)
+            uv.append(px[j] + rng.normal(0, sigma_px, 2))
+    return np.asarray(oc), np.asarray(op), np.asarray(uv)
+
+
+def test_pose_conversions_round_trip() -> None:
+    rng = np.random.default_rng(1)
+    r = Rotation.random(4, random_state=2).as_matrix()
+    t = rng.normal(size=(4, 3))
+    rv, c = poses_from_cam_from_world(r, t)
+    r2, t2 = cam_from_world_from_poses(rv, c)
+    np.testing.assert_allclose(r2, r, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+
+
+def test_recovers_poses_and_points_with_gcps_and_gnss() -> None:
+    rng, rots, centres, pts, gcps = _ba_scene()
+    oc, op, uv = _ba_observe(rots, centres, pts, rng, 0.3)
+    gc, gp, guv = _ba_observe(rots, centres, gcps, rng, 0.3)
+    assert len(np.unique(gp)) == 4
+    # Perturb: a bent, shifted model (what SfM + a similarity leaves behind).
+    n = len(centres)
+    c0 = centres + np.column_stack([0.05 * np.sin(np.arange(n)), 0.04 * np.ones(n), 0.06 * np.cos(np.arange(n) / 2)])
+    r0 = np.einsum("nij,njk->nik", Rotation.from_rotvec(rng.normal(0, 0.004, (n, 3))).as_matrix(), rots)
+    t0 = -np.einsum("nij,nj->ni", r0, c0)
+    p0 = pts + rng.normal(0, 0.05, pts.shape)
+    gnss = centres + rng.normal(0, 0.03, centres.shape)
+    res = adjust_bundle(
+        K_BA, r0, t0, p0, oc, op, uv, gnss_centres=gnss, gcp_xyz=gcps, gcp_obs_camera=gc, gcp_obs_point=gp, gcp_obs_uv=guv,
+        tie_sigma_px=0.3, prior_sigma_m=0.03, gcp_sigma_px=0.3,
+    )
+    assert res.iterations > 0
+    centre_err = np.sqrt(np.mean(np.sum((res.centres - centres) ** 2, axis=1)))
+    assert centre_err < 0.02, centre_err
+    ang = Rotation.from_matrix(np.einsum("nij,nkj->nik", res.rotations, rots)).magnitude()
+    assert np.max(ang) < np.radians(0.05)
+    # Forward motion: a point seen twice far ahead has a poor depth; judge the well-observed ones.
+    seen = np.flatnonzero(np.bincount(op, minlength=len(pts)) >= 4)
+    pt_err = np.median(np.linalg.norm(res.points[seen] - pts[seen], axis=1))
+    assert pt_err < 0.02, pt_err
+    assert res.tie_rms_px < 0.5 < res.tie_rms_px_before
+    assert res.gcp_rms_px < 0.6
+
+
+def test_gcps_correct_a_gnss_bias() -> None:
+    """A common GNSS offset (as from a wrong lever arm) is overruled by tightly weighted GCPs."""
+    rng, rots, centres, pts, gcps = _ba_scene(seed=3)
+    oc, op, uv = _ba_observe(rots, centres, pts, rng, 0.3)
+    gc, gp, guv = _ba_observe(rots, centres, gcps, rng, 0.2)
+    bias = np.array([0.08, -0.06, 0.05])
+    gnss = centres + bias
+    t0 = -np.einsum("nij,nj->ni", rots, gnss)
+    res = adjust_bundle(
+        K_BA, rots, t0, pts + bias, oc, op, uv, gnss_centres=gnss, gcp_xyz=gcps, gcp_obs_camera=gc, gcp_obs_point=gp,
+        gcp_obs_uv=guv, tie_sigma_px=0.3, prior_sigma_m=0.2, gcp_sigma_px=0.2,
+    )
+    err = np.sqrt(np.mean(np.sum((res.centres - centres) ** 2, axis=1)))
+    assert err < 0.03, err
+    assert res.gnss_rms_m > 0.05  # the priors were overruled, not obeyed
+
+
+def test_rejects_undetermined_datum() -> None:
+    rng, rots, centres, pts, gcps = _ba_scene()
+    oc, op, uv = _ba_observe(rots, centres, pts, rng, 0.3)
+    t = -np.einsum("nij,nj->ni", rots, centres)
+    with pytest.raises(ValueError, match="datum"):
+        adjust_bundle(K_BA, rots, t, pts, oc, op, uv)
+    with pytest.raises(ValueError, match="length"):
+        adjust_bundle(K_BA, rots, t, pts, oc, op[:-1], uv, gnss_centres=centres)

@@ -40,9 +40,13 @@ How:
    by side in the same coordinates, not fused into one track graph).
 5. ArUco targets detected in the key frames (and ODM observations) are
    triangulated (DLT + robust refinement); a robust similarity maps them to
-   the surveyed GCPs; then a bundle adjustment with the GCPs as fixed
-   control points (their image observations as extra reprojection terms)
-   lets the control correct the model's bending.
+   the surveyed GCPs; then a bundle adjustment
+   (:func:`railsight.core.gcp_adjust.adjust_bundle`, SciPy: pycolmap 4.2.1
+   cannot add observations to images that have points2D) refines the poses
+   and the longest-track tie points under tie reprojections, GNSS camera
+   centre priors and the reprojections of the fixed surveyed GCPs, so the
+   control corrects the model's bending; the other tie points follow by a
+   points-only pycolmap BA.  Check points never enter it.
 6. Check points are triangulated in the final model and compared to the survey.
 """
 
@@ -76,6 +80,11 @@ log = logging.getLogger(__name__)
 __all__ = ["CHECKPOINT_COLUMNS", "STAGE", "run"]
 
 CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh")
+
+# COLMAP pixel coordinates = OpenCV pixel coordinates + 0.5 (COLMAP's first pixel
+# centre is at (0.5, 0.5)).  Measured on the 10 km/h campaign: with the shift the
+# GCP reprojections after the adjustment fall from 1.1 to 0.8 px.
+COLMAP_PIXEL_OFFSET = 0.5
 
 
 # --------------------------------------------------------------------------- inputs
@@ -386,7 +395,9 @@ def _detect_targets(kf_dir: Path, models: list[Any], settings: Settings, progres
         mask = mask_img > 127 if mask_img is not None and gray is not None and mask_img.shape == gray.shape else None
         if gray is not None:
             for det in detect_aruco(gray, spec.dictionary, mask=mask):
-                found.append((str(det.id), _Obs(m, img.image_id, img.name, det.center, "aruco")))
+                # OpenCV puts pixel centres at integers, COLMAP (whose model and
+                # keypoints these detections meet) at +0.5: shift into COLMAP's convention.
+                found.append((str(det.id), _Obs(m, img.image_id, img.name, det.center + COLMAP_PIXEL_OFFSET, "aruco")))
         progress.advance()
     return found
 
@@ -413,56 +424,132 @@ def _triangulate(models: list[Any], obs: list[_Obs], max_px: float) -> tuple[NDA
     return tri.xyz, tri.rms_px, int(tri.inliers.sum())
 
 
-def _gcp_bundle_adjustment(models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], cfg: ReconstructSettings) -> dict[str, Any]:
-    """Bundle adjustment with GCPs as constant 3-D points observed in the images (extra reprojection terms)."""
+def _gcp_bundle_adjustment(
+    models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], kfs: _KeyFrames, cfg: ReconstructSettings
+) -> dict[str, Any]:
+    """Adjust each model with the GCPs as fixed control, GNSS centres as priors; write poses and points back.
+
+    pycolmap 4.2.1 cannot add the GCP observations to images that already have
+    points2D, so the adjustment runs in :func:`railsight.core.gcp_adjust.adjust_bundle`
+    on arrays read from the model.  Only ``gcp`` points may be in ``control``.
+    """
     import pycolmap
 
+    from railsight.core.gcp_adjust import adjust_bundle
+
+    index = {n: i for i, n in enumerate(kfs.names)}
     report: dict[str, Any] = {}
     for m, rec in enumerate(models):
-        added: list[int] = []
-        for gid, xyz in control.items():
-            elems = []
-            for o in obs.get(gid, []):
-                if o.model != m:
-                    continue
-                img = rec.images[o.image_id]
-                pts = list(img.points2D)
-                pts.append(pycolmap.Point2D(o.uv))
-                img.points2D = pycolmap.Point2DList(pts)
-                elems.append(pycolmap.TrackElement(o.image_id, len(pts) - 1))
-            if len(elems) >= 2:
-                added.append(rec.add_point3D(np.asarray(xyz, dtype=np.float64), pycolmap.Track(elems)))
-        if len(added) < 2:
-            report[str(m)] = {"skipped": f"{len(added)} GCP(s) seen twice or more in this model"}
-            for pid in added:
-                rec.delete_point3D(pid)
+        t0 = time.time()
+        image_ids = sorted(i for i in rec.reg_image_ids())
+        cams = [rec.cameras[rec.images[i].camera_id] for i in image_ids]
+        if any(c.model_name not in ("PINHOLE", "SIMPLE_PINHOLE") for c in cams):
+            # The adjustment models no lens distortion: raw (distorted) frames are not adjusted.
+            report[str(m)] = {"skipped": "the camera model has distortion parameters; only undistorted key frames are adjusted"}
             continue
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.refine_focal_length = cfg.refine_intrinsics
-        opts.refine_principal_point = False
-        opts.refine_extra_params = cfg.refine_intrinsics
-        opts.print_summary = False
-        opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        opts.ceres.loss_function_scale = 1.0
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            config.add_image(image_id)
-        for pid in added:
-            config.add_constant_point(pid)
-        if not cfg.refine_intrinsics:
-            for cam_id in rec.cameras:
-                config.set_constant_cam_intrinsics(cam_id)
-        # The constant control points fix datum and scale; no other gauge constraint.
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)
-        adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
-        summary = adjuster.solve()
-        for pid in added:
-            rec.delete_point3D(pid)
-        report[str(m)] = {"control_points": len(added), "summary": str(getattr(summary, "termination_type", ""))}
+        cam_of = {iid: j for j, iid in enumerate(image_ids)}
+        ks = np.asarray([c.calibration_matrix() for c in cams], dtype=np.float64)
+        rots, trans = [], []
+        for iid in image_ids:
+            mat = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
+            rots.append(mat[:, :3])
+            trans.append(mat[:, 3])
+        gnss = np.asarray([kfs.local[index[rec.images[i].name]] for i in image_ids], dtype=np.float64)
+        # Tie points with their observations (track length >= 2 by construction of the model).
+        pids = sorted(rec.point3D_ids())
+        if cfg.adjust_max_points and len(pids) > cfg.adjust_max_points:
+            # Longest tracks tie the most cameras together per unknown.
+            lengths = np.asarray([rec.points3D[p].track.length() for p in pids])
+            keep = np.sort(np.argsort(-lengths, kind="stable")[: cfg.adjust_max_points])
+            pids = [pids[i] for i in keep]
+        xyz = np.asarray([rec.points3D[p].xyz for p in pids], dtype=np.float64).reshape(-1, 3)
+        oc, op, ouv = [], [], []
+        for j, pid in enumerate(pids):
+            for el in rec.points3D[pid].track.elements:
+                oc.append(cam_of[el.image_id])
+                op.append(j)
+                ouv.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+        gids = sorted(control)
+        gc, gp, guv = [], [], []
+        for g_index, gid in enumerate(gids):
+            for o in obs.get(gid, []):
+                if o.model == m and o.image_id in cam_of:
+                    gc.append(cam_of[o.image_id])
+                    gp.append(g_index)
+                    guv.append(o.uv)
+        if not gc:
+            report[str(m)] = {"skipped": "no GCP observation in this model"}
+            continue
+        try:
+            res = adjust_bundle(
+                ks, np.asarray(rots), np.asarray(trans), xyz, oc, op, np.asarray(ouv).reshape(-1, 2),
+                gnss_centres=gnss, gcp_xyz=np.asarray([control[g] for g in gids]).reshape(-1, 3),
+                gcp_obs_camera=gc, gcp_obs_point=gp, gcp_obs_uv=np.asarray(guv).reshape(-1, 2),
+                tie_sigma_px=cfg.tie_sigma_px, prior_sigma_m=cfg.prior_sigma_m, gcp_sigma_px=cfg.gcp_sigma_px,
+                loss_scale=cfg.adjust_loss_scale, max_nfev=cfg.adjust_max_iterations,
+            )
+        except ValueError as exc:
+            report[str(m)] = {"skipped": str(exc)}
+            continue
+        if not (np.isfinite(res.tie_rms_px) and res.tie_rms_px <= max(3.0 * res.tie_rms_px_before, 2.0)):
+            # A diverged solve (bad start, e.g. a wrong GCP similarity) must not replace the model.
+            report[str(m)] = {**res.to_dict(), "skipped": f"rejected: tie reprojection {res.tie_rms_px:.3g} px after vs {res.tie_rms_px_before:.3g} px before"}
+            continue
+        for j, iid in enumerate(image_ids):
+            r = res.rotations[j]
+            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ res.centres[j])
+            img = rec.images[iid]
+            img.frame.set_cam_from_world(img.camera_id, pose)
+        for j, pid in enumerate(pids):
+            rec.points3D[pid].xyz = res.points[j]
+        if len(pids) < rec.num_points3D():
+            # The points left out follow the new poses: points-only BA with every pose fixed.
+            _refine_points_only(rec, cfg)
+        rec.update_point_3d_errors()
+        report[str(m)] = {
+            **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
+            "tie_points": len(pids), "cameras": len(image_ids), "seconds": round(time.time() - t0, 3),
+        }
     return report
 
 
+def _refine_points_only(rec: Any, cfg: ReconstructSettings) -> None:
+    import pycolmap
+
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = False
+    opts.refine_principal_point = False
+    opts.refine_extra_params = False
+    opts.print_summary = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+        config.set_constant_rig_from_world_pose(rec.images[image_id].frame_id)
+    for cam_id in rec.cameras:
+        config.set_constant_cam_intrinsics(cam_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+
 # --------------------------------------------------------------------------- run
+
+
+def _similarity_keeps_gnss(models: list[Any], t: Similarity, kfs: _KeyFrames, cfg: ReconstructSettings) -> bool:
+    """Whether the camera centres stay within ``max(10 sigma, 0.5 m)`` RMS of GNSS after ``t``."""
+    index = {n: i for i, n in enumerate(kfs.names)}
+    d = []
+    for rec in models:
+        for name, c in _centres(rec).items():
+            p = kfs.local[index[name]]
+            if np.all(np.isfinite(p)):
+                d.append(t.apply(c) - p)
+    return not d or _rms(np.asarray(d)) <= max(10 * cfg.prior_sigma_m, 0.5)
+
+
+def _georeferenced_by(gcp_report: dict[str, Any]) -> str:
+    adjusted = any("skipped" not in r for r in (gcp_report.get("bundle_adjustment") or {}).values())
+    base = "gcp" if gcp_report.get("similarity") else "gnss"
+    return base + "+gcp_ba" if adjusted else base
 
 
 def _rms(v: NDArray[np.float64]) -> float:
@@ -527,6 +614,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         # Ground control.
         gcp_report: dict[str, Any] = {"detected": {}, "similarity": None, "residuals": {}, "bundle_adjustment": None}
         check_rows: list[tuple[str, float, float, float]] = []
+        timings_extra: dict[str, float] = {}
         gcp_rmse = math.nan
         control_local: dict[str, NDArray[np.float64]] = {}
         kind: dict[str, str] = {}
@@ -563,6 +651,10 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 except ValueError:
                     fit = None
                     warnings.append("the triangulated GCPs are collinear; the model keeps its GNSS georeferencing")
+                if fit is not None and not _similarity_keeps_gnss(models, fit.transform, kfs, cfg):
+                    # Few, nearly collinear GCPs on a poor model can give a wild similarity (seen: scale 1.37).
+                    warnings.append("the GCP similarity moves the cameras far from their GNSS positions; rejected, the GNSS georeferencing stays")
+                    fit = None
                 if fit is not None:
                     sim = _to_sim3d(fit.transform)
                     for rec in models:
@@ -574,16 +666,16 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                     inlier_ids = [g for g, ok in zip(used, fit.inliers) if ok]
             elif ctl is not None:
                 warnings.append(f"only {len(used)} GCP(s) seen in two or more registered key frames: no GCP similarity, the GNSS georeferencing stays")
-            # Two GCPs suffice for the BA: the GNSS alignment already fixed the datum, the GCPs then correct it locally.
-            if cfg.gcp_bundle_adjustment and len(inlier_ids) >= 2:
+            # One GCP already helps: the GNSS priors in the adjustment fix the datum, the GCPs correct it locally.
+            # Check points never enter: inlier_ids holds only kind "gcp".
+            if cfg.gcp_bundle_adjustment and inlier_ids:
                 progress.start(None, "bundle adjustment with GCPs")
-                try:
-                    gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(
-                        models, {g: control_local[g] for g in inlier_ids}, obs, cfg
-                    )
-                except ValueError as exc:
-                    # pycolmap 4.2 refuses new points2D on an image that has some; see the report.
-                    warnings.append(f"GCP bundle adjustment skipped: {exc}")
+                t_ba = time.time()
+                gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(models, {g: control_local[g] for g in inlier_ids}, obs, kfs, cfg)
+                timings_extra["gcp_adjustment_s"] = round(time.time() - t_ba, 3)
+                for m, rep in gcp_report["bundle_adjustment"].items():
+                    if "skipped" in rep:
+                        warnings.append(f"GCP bundle adjustment of model {m} skipped: {rep['skipped']}")
             # GCP residuals after everything: re-triangulate in the final model.
             res = []
             for gid in inlier_ids:
@@ -633,7 +725,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "gcp": gcp_report,
             "transform": gcp_report["similarity"] or (gnss_fits[0]["transform"] if gnss_fits else None),
             "residuals": gcp_report["residuals"],
-            "georeferenced_by": "gcp" if gcp_report["similarity"] else ("gnss+gcp_ba" if gcp_report["bundle_adjustment"] else "gnss"),
+            "georeferenced_by": _georeferenced_by(gcp_report),
         }
         (tmp / "georef.json").write_text(json.dumps(georef, indent=2, default=float) + "\n", encoding="utf-8")
         buf = io.StringIO()
@@ -659,7 +751,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "georeferenced_by": georef["georeferenced_by"],
             "seconds": round(seconds, 3),
             "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
-            "timings": {"features_matching_s": round(t_match, 3), "mapping_s": round(t_map, 3)},
+            "timings": {"features_matching_s": round(t_match, 3), "mapping_s": round(t_map, 3), **timings_extra},
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         shutil.rmtree(work, ignore_errors=True)

@@ -60,3 +60,17 @@ def test_run_every_stage_then_skip(small_campaign: Path, tmp_path: Path) -> None
     assert after["calibrate"]["started"] == stages["calibrate"]["started"]
     assert after["ingest"]["summary"]["clock_method"] == "manual"
     assert after["keyframes"]["started"] > stages["keyframes"]["started"]
+
+
+def test_plain_video_runs_with_the_stages_that_apply(small_campaign: Path, tmp_path: Path) -> None:
+    project = tmp_path / "plain"
+    assert railsight("init", str(project), "--video", str(small_campaign / "video.mp4")).returncode == 0
+    result = railsight("run", str(project))
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.count("not applicable") == 2
+    stages = _stages(project)
+    assert set(stages) == {"keyframes"} and stages["keyframes"]["status"] == "done"
+    assert any("raw" in w for w in stages["keyframes"]["warnings"])
+    with (project / "keyframes" / "keyframes.csv").open(newline="") as fh:
+        keys = list(csv.DictReader(fh))
+    assert len(keys) >= 2 and all(row["e"] == "" for row in keys)

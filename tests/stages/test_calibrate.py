@@ -176,7 +176,7 @@ def test_camera_json_round_trip_and_errors(tmp_path: Path) -> None:
 
 def test_pipeline_stage(real_photos: list[Path], tmp_path: Path) -> None:
     from railsight.config import settings_from_mapping
-    from railsight.pipeline import run_stage
+    from railsight.pipeline import NullProgress, run_stage
     from railsight.project import create_project
     from railsight.stages.calibrate import STAGE
 
@@ -201,6 +201,11 @@ def test_pipeline_stage(real_photos: list[Path], tmp_path: Path) -> None:
     assert (project.root / "calibration" / "camera_preview.png").is_file()
     assert run_stage(stage, project, project.settings()).outcome == "skipped"
 
+    # Without photos or a camera the stage does not apply (later stages use raw frames) ...
     empty = create_project(tmp_path / "empty", settings_from_mapping({}))
+    report = run_stage(stage, empty, empty.settings())
+    assert report.outcome == "not applicable" and "raw frames" in report.reason
+    assert not (empty.root / "calibration").exists()
+    # ... and called directly it says what is missing.
     with pytest.raises(ProjectError, match="no chessboard photos"):
-        run_stage(stage, empty, empty.settings())
+        stage.run(empty, empty.settings(), NullProgress())

@@ -310,6 +310,8 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
 def _applies(project: Project, settings: Settings) -> str | None:
     if settings.inputs.camera:
         return f"camera given ({settings.inputs.camera})"
+    if not settings.inputs.calibration_images:
+        return "no chessboard photos and no camera.json: later stages use the raw frames"
     return None
 
 

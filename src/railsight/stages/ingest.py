@@ -738,6 +738,22 @@ def _write_outputs(
     return StageResult(outputs=[frames_csv, gpkg, report_path], warnings=warnings, summary=summary)
 
 
+def _applies(project: Project, settings: Settings) -> str | None:
+    """Ingest needs GNSS: a log, or GoPro telemetry inside the video(s)."""
+    if settings.inputs.gnss:
+        return None
+    from railsight.errors import RailsightError
+    from railsight.io.gpmf import find_gpmd_tracks
+
+    for video in settings.inputs.video:
+        try:
+            if find_gpmd_tracks(project.resolve(video)):
+                return None
+        except RailsightError:
+            return None  # let the run report what is wrong with the file
+    return "no GNSS log and no GoPro telemetry in the video: key frames get no positions"
+
+
 STAGE = Stage(
     name="ingest",
     folder="ingest",
@@ -745,4 +761,5 @@ STAGE = Stage(
     after=(),
     inputs=_inputs,
     run=run,
+    applies=_applies,
 )

@@ -22,7 +22,7 @@ import pytest
 
 from railsight.config import settings_for_inputs
 from railsight.core.lens import CameraModel, project_camera_points
-from railsight.errors import ConfigError, InputError, ParameterError
+from railsight.errors import ConfigError, InputError, ParameterError, ProjectError
 from railsight.io.campaign import read_campaign
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import create_project
@@ -100,8 +100,18 @@ def campaigns(tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
 
 
 def _project(tmp: Path, campaign: Path, camera: bool = True):
+    """A project of the campaign with ingest done (keyframes reads its frames.csv)."""
     settings = settings_for_inputs(campaign=read_campaign(campaign), camera=campaign / "truth/camera.json" if camera else None)
-    return create_project(tmp, settings), settings
+    project = create_project(tmp, settings)
+    run_stage(stage_by_name("ingest"), project, settings)
+    return project, settings
+
+
+def test_refused_before_ingest(campaigns: dict[int, Path], tmp_path: Path) -> None:
+    settings = settings_for_inputs(campaign=read_campaign(campaigns[10]), camera=campaigns[10] / "truth/camera.json")
+    project = create_project(tmp_path / "p", settings)
+    with pytest.raises(ProjectError, match="ingest"):
+        run_stage(stage_by_name("keyframes"), project, settings)
 
 
 @pytest.mark.parametrize("speed", [10, 30])
@@ -139,7 +149,7 @@ def test_plain_video_without_camera_or_gnss(campaigns: dict[int, Path], tmp_path
 
 
 def test_overlap_outside_its_range_is_refused(campaigns: dict[int, Path], tmp_path: Path) -> None:
-    _, settings = _project(tmp_path / "p", campaigns[10])
+    settings = settings_for_inputs(campaign=read_campaign(campaigns[10]))
     for bad in (0.5, 0.3, 0.99, 1.2):
         with pytest.raises(ParameterError, match="between 0.5 and 0.99"):
             with_overlap(settings, bad)

@@ -473,13 +473,10 @@ def _videos(project: Project, settings: Settings) -> list[Path]:
 
 
 def _inputs(project: Project, settings: Settings) -> list[Path]:
-    # The earlier stages' outputs are read when present (a plain video has
-    # neither), so they are fingerprinted as inputs rather than required.
+    # calibration/ and ingest/ are fingerprinted through STAGE.after.
     paths = _videos(project, settings)
-    paths.append(project.stage_dir("calibration") / "camera.json")
     if settings.inputs.camera:
         paths.append(project.resolve(settings.inputs.camera))
-    paths.append(project.stage_dir("ingest") / "frames.csv")
     return paths
 
 
@@ -645,7 +642,9 @@ STAGE = Stage(
     name="keyframes",
     folder="keyframes",
     section="keyframes",
-    after=(),  # reads calibration/ and ingest/ when they exist (see _inputs)
+    # Both may not apply (a plain video has no chessboards and no GNSS); the
+    # pipeline then lets keyframes run on raw frames without positions.
+    after=("calibrate", "ingest"),
     inputs=_inputs,
     run=run,
 )

@@ -77,6 +77,9 @@ class Stage:
     applies
         Returns None when the stage should run, or why it does not apply
         (e.g. calibrate when a camera.json was given instead of photos).
+    reads
+        The outputs of the ``after`` stages it reads (project-relative
+        paths); only these are fingerprinted. Empty: all of their outputs.
     """
 
     name: str
@@ -86,6 +89,7 @@ class Stage:
     inputs: Callable[[Project, Settings], list[Path]]
     run: Callable[[Project, Settings, Progress], StageResult]
     applies: Callable[[Project, Settings], str | None] = lambda project, settings: None
+    reads: tuple[str, ...] = ()
 
 
 def registered_stages() -> list[Stage]:
@@ -117,7 +121,9 @@ def _input_prints(stage: Stage, project: Project, settings: Settings, manifest: 
     for upstream in stage.after:
         rec = manifest.get(upstream)
         if rec is not None and rec.status == "done":
-            prints.update({f"{upstream}:{k}": v for k, v in rec.outputs.items()})
+            prints.update(
+                {f"{upstream}:{k}": v for k, v in rec.outputs.items() if not stage.reads or k in stage.reads}
+            )
     return prints
 
 

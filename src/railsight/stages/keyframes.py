@@ -645,6 +645,7 @@ STAGE = Stage(
     # Both may not apply (a plain video has no chessboards and no GNSS); the
     # pipeline then lets keyframes run on raw frames without positions.
     after=("calibrate", "ingest"),
+    reads=("calibration/camera.json", "ingest/frames.csv"),
     inputs=_inputs,
     run=run,
 )

@@ -40,6 +40,7 @@ from pyproj import CRS
 
 from railsight.errors import FormatError, InputError, ParameterError
 from railsight.io.atomic import atomic_path
+from railsight.io.table import csv_text
 
 __all__ = [
     "KINDS",
@@ -273,19 +274,12 @@ def write_survey_csv(path: str | os.PathLike[str], points: SurveyPoints, decimal
     """
     if len(set(points.id.tolist())) != len(points):
         raise ParameterError("survey point ids must be unique to be written")
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["id", "e", "n", "h", "kind"])
-    for i in range(len(points)):
-        w.writerow([
-            points.id[i],
-            f"{points.e[i]:.{decimals}f}",
-            f"{points.n[i]:.{decimals}f}",
-            f"{points.h[i]:.{decimals}f}",
-            points.kind[i],
-        ])
+    rows = (
+        [points.id[i], f"{points.e[i]:.{decimals}f}", f"{points.n[i]:.{decimals}f}", f"{points.h[i]:.{decimals}f}", points.kind[i]]
+        for i in range(len(points))
+    )
     with atomic_path(path) as tmp:
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
+        tmp.write_text(csv_text(["id", "e", "n", "h", "kind"], rows), encoding="utf-8")
     return Path(path)
 
 

@@ -9,8 +9,6 @@ leaves nothing that looks like a campaign.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -28,6 +26,7 @@ from railsight.io.geojson import write_lines_geojson
 from railsight.io.gpx import write_gpx
 from railsight.io.nmea import write_nmea
 from railsight.io.survey import SurveyPoints, write_survey_csv
+from railsight.io.table import csv_text
 from railsight.io.video import write_video
 from railsight.pipeline import NullProgress, Progress
 from railsight.sim.alignment import AlignmentSpec
@@ -142,14 +141,6 @@ def video_start_utc(spec: CampaignSpec) -> tuple[float, float]:
     start = day + float(rng.uniform(0, 3600)) + float(rng.uniform(0, 1))
     camera_clock_error = float(rng.uniform(-3.0, 3.0))
     return start, camera_clock_error
-
-
-def _csv_text(header: list[str], rows: list[list[Any]]) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
-    return buf.getvalue()
 
 
 def _concat_points(parts: list[SurveyPoints]) -> SurveyPoints:
@@ -359,7 +350,7 @@ def _write_truth(
     for track in sorted(centre):
         chainage, gauge_mm = world.gauge_profile(track)
         gauge_rows += [[track, f"{c:.3f}", f"{g:.2f}"] for c, g in zip(chainage, gauge_mm, strict=True)]
-    write_text_atomic(truth / "gauge.csv", _csv_text(["track_id", "chainage_m", "gauge_mm"], gauge_rows))
+    write_text_atomic(truth / "gauge.csv", csv_text(["track_id", "chainage_m", "gauge_mm"], gauge_rows))
     pose_rows = []
     for i in range(len(trajectory)):
         c = trajectory.center[i]
@@ -373,7 +364,7 @@ def _write_truth(
         )
     header = ["frame", "video_time_s", "utc", "e", "n", "h", "omega", "phi", "kappa", "qw", "qx", "qy", "qz",
               "antenna_e", "antenna_n", "antenna_h", "speed_mps", "chainage_m"]
-    write_text_atomic(truth / "poses.csv", _csv_text(header, pose_rows))
+    write_text_atomic(truth / "poses.csv", csv_text(header, pose_rows))
     field = valid_field(camera)
     renderer_settings = RenderSettings(exposure_s=spec.exposure_s, seed=spec.seed)
     cam = camera.to_dict() | {

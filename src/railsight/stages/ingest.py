@@ -29,11 +29,10 @@ speed (the MP4's ``creation_time``, if any, only narrows the search window).
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 import os
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -45,14 +44,30 @@ from numpy.typing import NDArray
 
 from railsight.config import IngestSettings, Settings
 from railsight.core.frames import FramePositions, MotionMeter, frame_positions, utm_epsg
-from railsight.core.timesync import ClockOffset, offset_from_gpsu, offset_from_speed_correlation
+from railsight.core.timesync import (
+    ClockOffset,
+    offset_from_gpsu,
+    offset_from_speed_correlation,
+)
 from railsight.core.trajectory import (
-    SmoothTrack, TrackFixes, fast_gcv_bandwidth, reject_outliers, smooth_track, sort_and_dedupe,
+    SmoothTrack,
+    TrackFixes,
+    fast_gcv_bandwidth,
+    reject_outliers,
+    smooth_track,
+    sort_and_dedupe,
 )
 from railsight.errors import InputError, ParameterError, ProcessingError
 from railsight.io.atomic import write_json_atomic, write_text_atomic
 from railsight.io.gpkg import line_layer, point_layer, write_gpkg
-from railsight.io.video_reader import FrameScan, VideoInfo, crop_rows, gray_size, scan_video
+from railsight.io.table import csv_text
+from railsight.io.video_reader import (
+    FrameScan,
+    VideoInfo,
+    crop_rows,
+    gray_size,
+    scan_video,
+)
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -480,9 +495,10 @@ class _VideoResult:
 
 
 def _frames_csv(results: list[_VideoResult]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(FRAMES_COLUMNS)
+    return csv_text(FRAMES_COLUMNS, _frame_rows(results))
+
+
+def _frame_rows(results: list[_VideoResult]) -> Iterator[list[Any]]:
     for k, r in enumerate(results):
         t = r.scan.times_s
         utc = _iso(t + r.clock.offset_s)
@@ -491,11 +507,10 @@ def _frames_csv(results: list[_VideoResult]) -> str:
             _fmt(r.pos.heading_deg, 4), _fmt(r.pos.speed_mps, 4),
         ]
         for i in range(t.size):
-            w.writerow([
+            yield [
                 r.first_frame + i, *(c[i] for c in cols), int(r.pos.clip[i]),
                 "true" if r.pos.gnss_ok[i] else "false", "true" if r.pos.stopped[i] else "false", k,
-            ])
-    return buf.getvalue()
+            ]
 
 
 def _write_gpkg(path: Path, gnss: GnssData, track: Track, results: list[_VideoResult]) -> None:

@@ -43,7 +43,6 @@ without editing the file (the manifest records the setting used, so a later
 from __future__ import annotations
 
 import csv
-import io
 import logging
 import math
 import time
@@ -59,10 +58,16 @@ from numpy.typing import NDArray
 from railsight.config import KeyframesSettings, Settings
 from railsight.core import overlap as ov
 from railsight.core.calibration import UndistortionMaps, undistortion_maps
-from railsight.core.keyframe_selection import Gap, KeyFrame, Measurement, select_keyframes
+from railsight.core.keyframe_selection import (
+    Gap,
+    KeyFrame,
+    Measurement,
+    select_keyframes,
+)
 from railsight.errors import InputError, ParameterError
 from railsight.io.atomic import atomic_dir
 from railsight.io.camera_json import read_camera_json
+from railsight.io.table import csv_text
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -595,11 +600,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
             first_frame += len(res.times)
 
-        header = io.StringIO()
-        writer = csv.writer(header, lineterminator="\n")
-        writer.writerow(KEYFRAMES_COLUMNS)
-        writer.writerows(rows)
-        (tmp / "keyframes.csv").write_text(header.getvalue(), encoding="utf-8")
+        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, rows), encoding="utf-8")
         overlaps = [float(r[6]) for r in rows if r[6]]
         below = [o for o in overlaps if o < cfg.overlap - 0.10]
         seconds = time.time() - started

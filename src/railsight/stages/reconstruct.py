@@ -52,8 +52,6 @@ How:
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import math
@@ -72,6 +70,7 @@ from railsight.core.georef import Similarity, fit_similarity_robust, triangulate
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.colmap_model import read_keyframes_csv, write_ply
+from railsight.io.table import csv_text
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -728,12 +727,8 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "georeferenced_by": _georeferenced_by(gcp_report),
         }
         (tmp / "georef.json").write_text(json.dumps(georef, indent=2, default=float) + "\n", encoding="utf-8")
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(CHECKPOINT_COLUMNS)
-        for gid, de, dn, dh in check_rows:
-            w.writerow([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}"])
-        (tmp / "checkpoints.csv").write_text(buf.getvalue(), encoding="utf-8")
+        rows = ([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}"] for gid, de, dn, dh in check_rows)
+        (tmp / "checkpoints.csv").write_text(csv_text(CHECKPOINT_COLUMNS, rows), encoding="utf-8")
         (tmp / "unregistered.txt").write_text("".join(f"{n}\n" for n in unregistered), encoding="utf-8")
         seconds = time.time() - started
         summary = {

@@ -5,7 +5,7 @@ Usage::
     python benchmarks/bench_reconstruct.py [PROJECT] [--preset demo] [--speed-kph 10] [--length-m 60] [--scale 1.0]
 
 With a PROJECT that has run keyframes, only reconstruct runs (forced).
-Without, a campaign is simulated into a temporary folder and taken through
+With ``--campaign DIR`` that campaign is used; without either, a campaign is simulated into a temporary folder and taken through
 calibrate, ingest and keyframes first (not timed).  Prints the summary,
 seconds per key frame, camera-centre RMS against truth/poses.csv and the
 check-point RMSE.
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _prepare(root: Path, preset: str, speed: float, length: float, scale: float) -> tuple[Path, Path]:
+def _prepare(root: Path, preset: str, speed: float, length: float, scale: float, campaign: Path | None = None) -> tuple[Path, Path]:
     from railsight.config import settings_for_inputs
     from railsight.errors import RailsightError
     from railsight.io.campaign import read_campaign
@@ -32,8 +32,9 @@ def _prepare(root: Path, preset: str, speed: float, length: float, scale: float)
     from railsight.sim.campaign import simulate_campaign
     from railsight.sim.presets import campaign_spec
 
-    campaign = root / "campaign"
-    simulate_campaign(campaign, campaign_spec(preset, speed_kph=speed, length_m=length, image_scale=scale), overwrite=True)
+    if campaign is None:
+        campaign = root / "campaign"
+        simulate_campaign(campaign, campaign_spec(preset, speed_kph=speed, length_m=length, image_scale=scale), overwrite=True)
     settings = settings_for_inputs(campaign=read_campaign(campaign))
     project = create_project(root / "project", settings, overwrite=True)
     for name in ("calibrate", "ingest", "keyframes"):
@@ -74,6 +75,7 @@ def main() -> None:
     ap.add_argument("--speed-kph", type=float, default=10.0)
     ap.add_argument("--length-m", type=float, default=60.0)
     ap.add_argument("--scale", type=float, default=1.0)
+    ap.add_argument("--campaign", type=Path, help="an already simulated campaign to take through the stages (instead of simulating one)")
     args = ap.parse_args()
     from railsight.pipeline import NullProgress
     from railsight.project import open_project
@@ -81,14 +83,14 @@ def main() -> None:
 
     if args.project is None:
         root = Path(tempfile.mkdtemp(prefix="bench_reconstruct_"))
-        campaign, project_dir = _prepare(root, args.preset, args.speed_kph, args.length_m, args.scale)
+        campaign, project_dir = _prepare(root, args.preset, args.speed_kph, args.length_m, args.scale, args.campaign)
     else:
         project_dir = args.project
         project = open_project(project_dir)
         campaign = Path(project.settings().inputs.campaign or project_dir)
     project = open_project(project_dir)
     started = time.perf_counter()
-    # Not in pipeline.STAGE_MODULES yet (the lead decides): call the stage directly.
+    # The stage's own work only (no manifest bookkeeping), so the time is the stage's.
     report = reconstruct.run(project, project.settings(), NullProgress())
     seconds = time.perf_counter() - started
     summary = json.loads((project.root / "reconstruction/summary.json").read_text())

@@ -18,13 +18,11 @@ def shared_data() -> Path:
     return SHARED_DATA.resolve()
 
 
-@pytest.fixture(scope="session")
-def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The ``test-small`` preset: 40 m straight at 20 km/h, half-resolution video.
+def _campaign_once(tmp_path_factory: pytest.TempPathFactory, preset: str) -> Path:
+    """Simulate ``preset`` once per test run and return its folder.
 
-    Simulated once per test run: under pytest-xdist the workers share the
-    run's base folder and take turns through a lock, so only the first one
-    renders. Tests must not modify it.
+    Under pytest-xdist the workers share the run's base folder and take turns
+    through a lock, so only the first one renders.
     """
     import fcntl
     import os
@@ -34,12 +32,24 @@ def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     base = tmp_path_factory.getbasetemp()
     shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    out = shared / "small_campaign"
-    with open(shared / "small_campaign.lock", "w") as lock:
+    out = shared / f"campaign-{preset}"
+    with open(shared / f"campaign-{preset}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (out / "campaign.json").is_file():
-            simulate_campaign(out, campaign_spec("test-small"), overwrite=True)
+            simulate_campaign(out, campaign_spec(preset), overwrite=True)
     return out
+
+
+@pytest.fixture(scope="session")
+def small_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``test-small`` preset: 40 m straight at 20 km/h, half-resolution video. Tests must not modify it."""
+    return _campaign_once(tmp_path_factory, "test-small")
+
+
+@pytest.fixture(scope="session")
+def recon_campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``test-recon`` preset: 36 m straight at 10 km/h, a target every 6 m. Tests must not modify it."""
+    return _campaign_once(tmp_path_factory, "test-recon")
 
 
 @pytest.fixture(scope="session")

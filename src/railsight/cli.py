@@ -233,6 +233,15 @@ def keyframes(
     _print_reports([report])
 
 
+@app.command()
+def reconstruct(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Build the 3D model of the key frames (pycolmap SfM), tie it to GNSS and the ground control."""
+    _run_one_stage("reconstruct", project, force)
+
+
 def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
     from railsight.pipeline import run_stage, stage_by_name
     from railsight.project import open_project

@@ -185,6 +185,12 @@ class ReconstructSettings(_Section):
     mapper_pose_priors: bool = Field(
         False, description="give the GNSS positions to COLMAP's mapper as pose priors (else: aligned after mapping by a robust similarity)"
     )
+    init_min_baseline_m: float = Field(1.0, gt=0, description="shortest GNSS baseline of the mapper's initial pair (m)")
+    init_max_baseline_m: float = Field(6.0, gt=0, description="longest GNSS baseline of the mapper's initial pair (m)")
+    init_min_forward: float = Field(
+        0.8, ge=0, le=1, description="the initial pair's relative translation must lie this much along the optical axis (|t_z|/|t|)"
+    )
+    init_pair_trials: int = Field(10, ge=1, description="best-ranked candidate initial pairs tested before COLMAP chooses itself")
     refine_intrinsics: bool = Field(False, description="refine focal length and principal point in bundle adjustment (else held fixed)")
     prior_sigma_m: float = Field(0.05, gt=0, description="standard deviation of a GNSS camera position used as pose prior (m)")
     min_keyframes: int = Field(5, ge=3, description="fewest key frames to attempt a reconstruction")

@@ -24,7 +24,7 @@ from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
 log = logging.getLogger(__name__)
 
 #: Stage modules in pipeline order; later issues append theirs.
-STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "keyframes")
+STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "keyframes", "reconstruct")
 
 
 class Progress(Protocol):

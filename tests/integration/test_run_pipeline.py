@@ -21,10 +21,11 @@ def _stages(project: Path) -> dict[str, dict]:
     return json.loads((project / "manifest.json").read_text())["stages"]
 
 
-def test_run_every_stage_then_skip(small_campaign: Path, tmp_path: Path) -> None:
+def test_run_stages_then_skip(small_campaign: Path, tmp_path: Path) -> None:
+    # Up to keyframes: the skip-if-done logic is the point here (reconstruct has its own tests).
     project = tmp_path / "project"
     assert railsight("init", str(project), "--campaign", str(small_campaign)).returncode == 0
-    first = railsight("run", str(project))
+    first = railsight("run", str(project), "--until", "keyframes")
     assert first.returncode == 0, first.stderr[-2000:]
     stages = _stages(project)
     assert [name for name, rec in stages.items() if rec["status"] == "done"] == ["calibrate", "ingest", "keyframes"]
@@ -39,7 +40,7 @@ def test_run_every_stage_then_skip(small_campaign: Path, tmp_path: Path) -> None
     by_frame = {row["frame"]: row for row in frames}
     assert all(row["e"] == by_frame[row["frame"]]["e"] for row in keys)
 
-    again = railsight("run", str(project))
+    again = railsight("run", str(project), "--until", "keyframes")
     assert again.returncode == 0
     assert again.stdout.count("skipped") == 3
     assert _stages(project)["ingest"]["seconds"] == stages["ingest"]["seconds"]
@@ -47,14 +48,14 @@ def test_run_every_stage_then_skip(small_campaign: Path, tmp_path: Path) -> None
     # Rerunning ingest with identical results leaves keyframes current (content fingerprints) ...
     forced = railsight("run", str(project), "--from", "ingest", "--until", "ingest", "--force")
     assert forced.returncode == 0
-    assert railsight("run", str(project)).stdout.count("skipped") == 3
+    assert railsight("run", str(project), "--until", "keyframes").stdout.count("skipped") == 3
     # ... while an ingest setting that changes frames.csv makes keyframes stale too, not calibrate.
     config = project / "railsight.yaml"
     offset = json.loads((small_campaign / "truth" / "world.json").read_text())["clock_offset_s"]
     text = config.read_text()
     assert "clock_offset_s: null" in text
     config.write_text(text.replace("clock_offset_s: null", f"clock_offset_s: {offset + 0.2}"))
-    changed = railsight("run", str(project))
+    changed = railsight("run", str(project), "--until", "keyframes")
     assert changed.returncode == 0, changed.stderr[-2000:]
     after = _stages(project)
     assert after["calibrate"]["started"] == stages["calibrate"]["started"]
@@ -67,7 +68,7 @@ def test_plain_video_runs_with_the_stages_that_apply(small_campaign: Path, tmp_p
     assert railsight("init", str(project), "--video", str(small_campaign / "video.mp4")).returncode == 0
     result = railsight("run", str(project))
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.count("not applicable") == 2
+    assert result.stdout.count("not applicable") == 3  # calibrate, ingest, reconstruct
     stages = _stages(project)
     assert set(stages) == {"keyframes"} and stages["keyframes"]["status"] == "done"
     assert any("raw" in w for w in stages["keyframes"]["warnings"])

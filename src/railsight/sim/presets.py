@@ -104,6 +104,11 @@ PRESETS: dict[str, CampaignSpec] = {
     "test-small": CampaignSpec(
         preset="test-small", length_m=40.0, speed_kph=20.0, radius_m=0.0, image_scale=0.5, calibration_views=20
     ),
+    # Reconstruction in CI time: 36 m at 10 km/h with a target every 6 m, so
+    # that the check point at 27 m has two control points on either side.
+    "test-recon": CampaignSpec(
+        preset="test-recon", length_m=36.0, speed_kph=10.0, radius_m=0.0, image_scale=0.5, gcp_spacing_m=6.0
+    ),
     "test-curve": CampaignSpec(preset="test-curve", length_m=60.0, speed_kph=30.0, radius_m=300.0, image_scale=0.5),
     "two-track": CampaignSpec(preset="two-track", length_m=120.0, second_track=True),
 }

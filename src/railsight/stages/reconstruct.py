@@ -76,7 +76,7 @@ from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHECKPOINT_COLUMNS", "STAGE", "run"]
+__all__ = ["CHECKPOINT_COLUMNS", "STAGE", "ReconstructInputs", "read_inputs", "run"]
 
 CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh")
 
@@ -195,10 +195,47 @@ def _features_and_matches(db_path: Path, kf_dir: Path, kfs: _KeyFrames, cfg: Rec
         pycolmap.match_spatial(db_path, matching_options=match, pairing_options=spatial, verification_options=verify, device=pycolmap.Device.cpu)
 
 
-def _map(db_path: Path, kf_dir: Path, out: Path, cfg: ReconstructSettings) -> list[Any]:
+def _initial_pair(db_path: Path, kfs: _KeyFrames, cfg: ReconstructSettings) -> tuple[int, int, dict[str, Any]] | None:
+    """The initial pair for the mapper (see :mod:`railsight.core.initial_pair`), or None to let COLMAP choose."""
+    import pycolmap
+
+    from railsight.core.initial_pair import PairCandidate, choose_initial_pair, forward_fraction, inlier_pixels
+
+    if not kfs.undistorted:
+        return None  # raw frames: no pinhole camera to test the pose with
+    cam = kfs.camera
+    k = np.array([[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]], [0.0, 0.0, 1.0]])
+    index = {n: i for i, n in enumerate(kfs.names)}
+    with pycolmap.Database.open(db_path) as db:
+        names = {img.image_id: img.name for img in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        by_pair: dict[tuple[int, int], Any] = {}
+        candidates = []
+        for pid, geom in zip(pair_ids, geometries):
+            a, b = pid if isinstance(pid, tuple) else pycolmap.pair_id_to_image_pair(pid)
+            ia, ib = index[names[a]], index[names[b]]
+            baseline = float(np.linalg.norm(kfs.local[ia] - kfs.local[ib]))
+            calibrated = geom.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            candidates.append(PairCandidate(a, b, len(geom.inlier_matches), baseline, calibrated, (ia + ib) / 2 / max(len(kfs.names) - 1, 1)))
+            by_pair[(a, b)] = geom
+        ranked = choose_initial_pair(candidates, cfg.init_min_baseline_m, cfg.init_max_baseline_m)
+        for c in ranked[: cfg.init_pair_trials]:
+            x1, x2 = inlier_pixels(db.read_keypoints(c.image1), db.read_keypoints(c.image2),
+                                   np.asarray(by_pair[(c.image1, c.image2)].inlier_matches), COLMAP_PIXEL_OFFSET)
+            fwd = forward_fraction(x1, x2, k, seed=max(cfg.seed, 0))
+            if np.isfinite(fwd) and fwd >= cfg.init_min_forward:
+                info = {"images": [names[c.image1], names[c.image2]], "inliers": c.inliers,
+                        "baseline_m": round(c.baseline_m, 3), "forward": round(fwd, 4)}
+                return c.image1, c.image2, info
+    return None
+
+
+def _map(db_path: Path, kf_dir: Path, out: Path, cfg: ReconstructSettings, init: tuple[int, int] | None = None) -> list[Any]:
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
+    if init is not None:
+        opts.init_image_id1, opts.init_image_id2 = init
     opts.use_prior_position = cfg.mapper_pose_priors
     opts.use_robust_loss_on_prior_position = True
     opts.ba_refine_focal_length = cfg.refine_intrinsics
@@ -560,22 +597,52 @@ def _num(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), 5)
 
 
+@dataclass
+class ReconstructInputs:
+    """What the stage reads, checked: key frames, control points, ODM observations, and warnings about them."""
+
+    keyframes: _KeyFrames
+    control: _Control | None
+    gcp_list: list[tuple[str, str, NDArray[np.float64], NDArray[np.float64]]]
+    warnings: list[str]
+
+
+def read_inputs(project: Project, settings: Settings) -> ReconstructInputs:
+    """Read and check the stage's inputs before any work (so bad input fails in seconds).
+
+    Raises
+    ------
+    ProjectError
+        keyframes has not run, or its images are missing.
+    ProcessingError
+        Too few key frames, or too few with a GNSS position.
+    InputError
+        The survey lies far from the GNSS track (another CRS), or gcp_list.txt
+        names images that are not key frames.
+    """
+    cfg = settings.reconstruct
+    kfs = _read_keyframes(project, cfg)
+    ctl = _read_control(project, settings, kfs)
+    odm = _read_gcp_list(project, settings, kfs, ctl)
+    warnings = []
+    if ctl is not None and ctl.ignored_far:
+        warnings.append(
+            f"{len(ctl.ignored_far)} control point(s) lie more than {cfg.gcp_max_distance_m:g} m from the GNSS track and were ignored: "
+            + ", ".join(ctl.ignored_far[:10])
+        )
+    return ReconstructInputs(kfs, ctl, odm, warnings)
+
+
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Reconstruct and georeference the key frames; see the module docstring."""
     import pycolmap
 
     started = time.time()
     cfg = settings.reconstruct
-    warnings: list[str] = []
     kf_dir = project.stage_dir("keyframes")
-    kfs = _read_keyframes(project, cfg)
-    ctl = _read_control(project, settings, kfs)
-    odm = _read_gcp_list(project, settings, kfs, ctl)
-    if ctl is not None and ctl.ignored_far:
-        warnings.append(
-            f"{len(ctl.ignored_far)} control point(s) lie more than {cfg.gcp_max_distance_m:g} m from the GNSS track and were ignored: "
-            + ", ".join(ctl.ignored_far[:10])
-        )
+    checked = read_inputs(project, settings)
+    kfs, ctl, odm = checked.keyframes, checked.control, checked.gcp_list
+    warnings = list(checked.warnings)
     if cfg.seed >= 0:
         pycolmap.set_random_seed(cfg.seed)
     out_dir = project.stage_dir("reconstruction")
@@ -589,7 +656,8 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         t_match = time.time() - t0
         progress.start(None, "incremental mapping")
         t0 = time.time()
-        models = _map(db_path, kf_dir, work / "mapper", cfg)
+        init = _initial_pair(db_path, kfs, cfg)
+        models = _map(db_path, kf_dir, work / "mapper", cfg, init[:2] if init else None)
         t_map = time.time() - t0
         if not models:
             raise ProcessingError(
@@ -600,6 +668,11 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         for rec in models:
             t, rms = _align_to_gnss(rec, kfs, cfg)
             gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": _num(rms), "registered": rec.num_reg_images()})
+            if not (rms <= max(10 * cfg.prior_sigma_m, 0.5)):
+                warnings.append(
+                    f"a model of {rec.num_reg_images()} key frames departs from its GNSS positions by {rms:.2f} m RMS: "
+                    "its geometry is probably wrong (check the key-frame overlap and reconstruct.init_* settings)"
+                )
         registered = sorted({img.name for rec in models for img in rec.images.values() if img.has_pose})
         unregistered = [n for n in kfs.names if n not in set(registered)]
         if len(models) > 1:
@@ -746,6 +819,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "georeferenced_by": georef["georeferenced_by"],
             "seconds": round(seconds, 3),
             "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
+            "initial_pair": init[2] if init else None,
             "timings": {"features_matching_s": round(t_match, 3), "mapping_s": round(t_map, 3), **timings_extra},
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
@@ -761,6 +835,16 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
     return paths
 
 
+def _applies(project: Project, settings: Settings) -> str | None:
+    """A model is only georeferenced through GNSS positions of the key frames (GCPs then refine it)."""
+    from railsight.stages.ingest import STAGE as INGEST
+
+    no_gnss = INGEST.applies(project, settings)
+    if no_gnss:
+        return f"{no_gnss}; a reconstruction could not be georeferenced"
+    return None
+
+
 STAGE = Stage(
     name="reconstruct",
     folder="reconstruction",
@@ -768,4 +852,5 @@ STAGE = Stage(
     after=("keyframes",),
     inputs=_inputs,
     run=run,
+    applies=_applies,
 )

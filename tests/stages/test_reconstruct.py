@@ -1,0 +1,146 @@
+"""The reconstruct stage on a small simulated campaign, scored against the simulator's truth.
+
+``test-recon`` is 36 m of straight track at 10 km/h (half-resolution video)
+with an ArUco target every 6 m, so that its check point has control points
+on both sides: the figures of the issue (>= 95 % registered, camera centres
+within 0.10 m RMS, check point RMSE <= 0.05 m at 10 km/h) are measured on it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from railsight.config import Settings, settings_for_inputs, settings_to_yaml
+from railsight.errors import InputError, ProcessingError
+from railsight.io.campaign import read_campaign
+from railsight.pipeline import run_stage, stage_by_name
+from railsight.project import Project, create_project, open_project
+from railsight.stages.reconstruct import CHECKPOINT_COLUMNS, read_inputs
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def reconstructed(recon_campaign: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Project, Path]:
+    """The test-recon campaign taken through calibrate, ingest, keyframes and reconstruct."""
+    settings = settings_for_inputs(campaign=read_campaign(recon_campaign))
+    project = create_project(tmp_path_factory.mktemp("recon") / "project", settings)
+    for name in ("calibrate", "ingest", "keyframes", "reconstruct"):
+        report = run_stage(stage_by_name(name), project, settings)
+        assert report.outcome == "ran", (name, report)
+    return project, recon_campaign
+
+
+def _truth_centres(campaign: Path) -> dict[int, np.ndarray]:
+    with (campaign / "truth/poses.csv").open(newline="") as fh:
+        return {int(r["frame"]): np.array([float(r[k]) for k in "enh"]) for r in csv.DictReader(fh)}
+
+
+def test_accuracy_against_truth(reconstructed: tuple[Project, Path]) -> None:
+    import pycolmap
+
+    project, campaign = reconstructed
+    out = project.root / "reconstruction"
+    summary = json.loads((out / "summary.json").read_text())
+    georef = json.loads((out / "georef.json").read_text())
+    for key in ("registered", "total", "reprojection_px", "gcp_rmse_m", "checkpoint_rmse_m", "seconds"):
+        assert key in summary
+    assert georef["crs"] == "EPSG:32636" and len(georef["origin"]) == 3 and georef["transform"] is not None
+    assert summary["registered"] >= 0.95 * summary["total"]
+    assert summary["georeferenced_by"] == "gcp+gcp_ba"  # GCP similarity, then the GCP-constrained adjustment
+
+    # Camera centres of the written COLMAP model (local + origin) against the truth poses.
+    with (project.root / "keyframes/keyframes.csv").open(newline="") as fh:
+        frame_of = {r["image"]: int(r["frame"]) for r in csv.DictReader(fh)}
+    truth = _truth_centres(campaign)
+    origin = np.asarray(georef["origin"])
+    rec = pycolmap.Reconstruction(str(out / "sparse/0"))
+    names = {img.name for img in rec.images.values()}
+    assert names <= set(frame_of), "model image names must be key-frame image names"
+    d = np.array([np.asarray(img.projection_center()) + origin - truth[frame_of[img.name]] for img in rec.images.values() if img.has_pose])
+    centre_rms = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    assert centre_rms <= 0.10, f"camera centres {centre_rms:.3f} m RMS from truth"
+
+    # Check points: measured against the exact target centres too (the survey has 1 cm noise).
+    with (out / "checkpoints.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0].keys()) == CHECKPOINT_COLUMNS
+    assert len(rows) == summary["checkpoints"] >= 1
+    errors = np.array([[float(r[k]) for k in ("dE", "dN", "dh")] for r in rows])
+    rmse = float(np.sqrt(np.mean(np.sum(errors * errors, axis=1))))
+    assert rmse == pytest.approx(summary["checkpoint_rmse_m"], abs=1e-3)
+    assert rmse <= 0.05, f"check point RMSE {rmse:.3f} m"
+
+    # sparse.ply holds every point of every model, in absolute coordinates near the track.
+    head = (out / "sparse.ply").read_bytes()[:400].decode("ascii", "replace")
+    assert f"element vertex {summary['points']}" in head
+    assert (out / "unregistered.txt").is_file()
+
+
+def _copy_project(src: Project, dst: Path, settings: Settings) -> Project:
+    shutil.copytree(src.root, dst)
+    (dst / "railsight.yaml").write_text(settings_to_yaml(settings), encoding="utf-8")
+    return open_project(dst)
+
+
+def _survey(path: Path, rows: list[tuple[str, float, float, float, str]]) -> Path:
+    path.write_text("id,e,n,h,kind\n" + "".join(f"{i},{e:.3f},{n:.3f},{h:.3f},{k}\n" for i, e, n, h, k in rows))
+    return path
+
+
+def test_bad_inputs_fail_early_with_clear_messages(reconstructed: tuple[Project, Path], tmp_path: Path) -> None:
+    project, campaign = reconstructed
+    settings = project.settings()
+    with (project.root / "keyframes/keyframes.csv").open(newline="") as fh:
+        keys = list(csv.DictReader(fh))
+    e0, n0, h0 = (float(keys[0][k]) for k in "enh")
+
+    # A survey in another CRS: thousands of km from the track.
+    far = _survey(tmp_path / "far.csv", [("1", e0 - 3.2e6, n0 + 1.1e6, h0, "gcp"), ("2", e0 - 3.2e6, n0 + 1.1e6 + 6, h0, "gcp")])
+    other = settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"gcps": str(far)})})
+    with pytest.raises(InputError, match="another CRS"):
+        read_inputs(project, other)
+
+    # GCPs beside the track but outside the corridor: ignored with a warning naming them.
+    aside = _survey(tmp_path / "aside.csv", [("7", e0 + 80, n0, h0, "gcp"), ("8", float(keys[-1]["e"]), float(keys[-1]["n"]), h0, "gcp")])
+    checked = read_inputs(project, settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"gcps": str(aside)})}))
+    assert checked.control is not None and checked.control.ids == ["8"]
+    assert any("7" in w and "ignored" in w for w in checked.warnings)
+
+    # gcp_list.txt naming an image that is not a key frame.
+    gcp_list = tmp_path / "gcp_list.txt"
+    gcp_list.write_text(f"EPSG:32636\n{e0:.3f} {n0:.3f} {h0:.3f} 100 200 frame_999999.jpg 1\n")
+    odm = settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"gcp_list": str(gcp_list)})})
+    with pytest.raises(InputError, match="frame_999999.jpg"):
+        read_inputs(project, odm)
+
+    # Too few key frames (a video too short): a processing error before any work.
+    short = _copy_project(project, tmp_path / "short", settings)
+    kf_csv = short.root / "keyframes/keyframes.csv"
+    lines = kf_csv.read_text().splitlines(keepends=True)
+    kf_csv.write_text("".join(lines[:4]))
+    with pytest.raises(ProcessingError, match="only 3 key frame"):
+        read_inputs(short, settings)
+
+
+def test_cli_bad_survey_exits_cleanly_and_keeps_the_model(reconstructed: tuple[Project, Path], tmp_path: Path) -> None:
+    project, _ = reconstructed
+    settings = project.settings()
+    with (project.root / "keyframes/keyframes.csv").open(newline="") as fh:
+        first = next(csv.DictReader(fh))
+    far = _survey(tmp_path / "far.csv", [("1", float(first["e"]) + 2.5e6, float(first["n"]), 0.0, "gcp")])
+    copy = _copy_project(project, tmp_path / "p", settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"gcps": str(far)})}))
+    before = (copy.root / "reconstruction/summary.json").read_bytes()
+    result = subprocess.run([sys.executable, "-m", "railsight", "reconstruct", str(copy.root)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 3
+    assert "Traceback" not in result.stderr and str(far) in result.stderr
+    assert len(result.stderr.strip().splitlines()) <= 2  # the message and its hint
+    assert (copy.root / "reconstruction/summary.json").read_bytes() == before

@@ -180,6 +180,9 @@ class ReconstructSettings(_Section):
 
     max_image_size: int = Field(1280, ge=320, description="SIFT runs on images downscaled to this longest side (px)")
     max_features: int = Field(2000, ge=200, description="most SIFT features per key frame")
+    sift_first_octave: int = Field(
+        0, ge=-1, le=1, description="first SIFT octave: -1 doubles the image first (more small features, about 8x slower), 0 starts at full size"
+    )
     sequential_overlap: int = Field(4, ge=1, description="match each key frame with this many following ones")
     gnss_pair_radius_m: float = Field(5.0, ge=0, description="also match key frames whose GNSS positions are this close (m); 0: off")
     mapper_pose_priors: bool = Field(

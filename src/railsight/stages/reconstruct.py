@@ -167,6 +167,9 @@ def _features_and_matches(db_path: Path, kf_dir: Path, kfs: _KeyFrames, cfg: Rec
     ext.max_image_size = cfg.max_image_size
     ext.num_threads = cfg.num_threads
     ext.sift.max_num_features = cfg.max_features
+    # COLMAP's default (-1) upsamples each image before SIFT; measured on a 960x540
+    # key frame: 3.6 s vs 0.43 s, and the camera's own resolution is enough here.
+    ext.sift.first_octave = cfg.sift_first_octave
     pycolmap.extract_features(
         db_path, kf_dir, image_names=kfs.names, camera_mode=pycolmap.CameraMode.SINGLE,
         reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu,

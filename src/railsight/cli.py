@@ -244,15 +244,21 @@ def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
     _print_reports([report])
 
 
-def _print_reports(reports: list) -> None:
+def _print_reports(reports: list, project: object | None = None) -> None:
     table = Table(title="railsight run")
     table.add_column("stage")
     table.add_column("outcome")
     table.add_column("seconds", justify="right")
+    table.add_column("warnings", justify="right")
     table.add_column("notes")
     for rep in reports:
         notes = rep.reason if rep.outcome != "ran" else "; ".join(rep.warnings)
-        table.add_row(rep.name, rep.outcome, f"{rep.seconds:.1f}", notes)
+        style = {"ran": "green", "skipped": "dim", "not applicable": "yellow"}.get(rep.outcome, "")
+        table.add_row(rep.name, f"[{style}]{rep.outcome}[/{style}]" if style else rep.outcome, f"{rep.seconds:.1f}",
+                      str(len(rep.warnings)), notes, end_section=False)
+    ran = [r for r in reports if r.outcome == "ran"]
+    table.add_section()
+    table.add_row("total", f"{len(ran)} ran", f"{sum(r.seconds for r in reports):.1f}", str(sum(len(r.warnings) for r in reports)), "")
     out.print(table)
 
 
@@ -280,13 +286,14 @@ def demo(
     out_dir: Annotated[Path, typer.Argument(help="Folder for the demo campaign and project.")] = Path("demo"),
     overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = False,
 ) -> None:
-    """Simulate the demo corridor, run every stage, and print where the outputs are."""
+    """Simulate the demo corridor, run every stage, evaluate, report, and print where the report is."""
     from railsight.config import settings_for_inputs
     from railsight.io.campaign import read_campaign
-    from railsight.pipeline import run_pipeline
+    from railsight.pipeline import stage_by_name
     from railsight.project import create_project
     from railsight.sim.campaign import simulate_campaign
     from railsight.sim.presets import campaign_spec
+    from railsight.study import run_everything, tail_stages
 
     campaign_dir = out_dir / "campaign"
     project_dir = out_dir / "project"
@@ -295,15 +302,101 @@ def demo(
     with _progress_bar() as bar:
         simulate_campaign(campaign_dir, campaign_spec("demo"), RichStageProgress(bar, "simulate"), overwrite=True)
         project = create_project(project_dir, settings_for_inputs(campaign=read_campaign(campaign_dir)), overwrite=True)
-        reports = run_pipeline(project, force=True, progress_for=lambda st: RichStageProgress(bar, st.name))
+        reports = run_everything(project, force=True, progress_for=lambda st: RichStageProgress(bar, st.name))
     _print_reports(reports)
     out.print(f"campaign: [bold]{campaign_dir.resolve()}[/bold]")
     out.print(f"project:  [bold]{project_dir.resolve()}[/bold]")
-    from railsight.pipeline import stage_by_name
-
+    folders = {st.name: st.folder for st in tail_stages()}
     for rep in reports:
         if rep.outcome == "ran":
-            out.print(f"  {rep.name:<12} {project.stage_dir(stage_by_name(rep.name).folder)}")
+            folder = folders.get(rep.name) or stage_by_name(rep.name).folder
+            out.print(f"  {rep.name:<12} {project.stage_dir(folder)}")
+    metrics = project.stage_dir("evaluate") / "metrics.json"
+    if metrics.is_file():
+        import json
+
+        m = json.loads(metrics.read_text(encoding="utf-8"))
+        shown = ", ".join(f"{k} {m.get(k)}" for k in ("checkpoint_rmse_m", "rail_rmse_m", "gauge_rmse_mm", "completeness"))
+        out.print(f"accuracy: {shown}")
+    out.print(f"report:   [bold]{project.stage_dir('report') / 'index.html'}[/bold]")
+
+
+@app.command()
+def evaluate(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Accuracy: check points, rails and gauge against the survey (and a simulated campaign's truth) into evaluate/metrics.json."""
+    import json
+
+    from railsight.project import open_project
+
+    _run_module_stage("evaluate", project, force)
+    m = json.loads((open_project(project).stage_dir("evaluate") / "metrics.json").read_text(encoding="utf-8"))
+    ref = m.get("reference", {})
+    for key in ("checkpoint_rmse_m", "rail_rmse_m", "gauge_rmse_mm", "completeness", "correctness", "false_detection_m"):
+        out.print(f"{key:<20} {m.get(key)!s:<10} {('against the ' + ref[key]) if ref.get(key) else ''}")
+
+
+@app.command()
+def report(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Write report/index.html: one self-contained page (no network needed) of inputs, stages, results and accuracy."""
+    _run_module_stage("report", project, force)
+    from railsight.project import open_project
+
+    out.print(f"report: [bold]{open_project(project).stage_dir('report') / 'index.html'}[/bold]")
+
+
+def _run_module_stage(name: str, project_dir: Path, force: bool):  # type: ignore[no-untyped-def]
+    """Run a stage by its module (it need not be registered in the pipeline yet)."""
+    import importlib
+
+    from railsight.pipeline import run_stage
+    from railsight.project import open_project
+
+    proj = open_project(project_dir)
+    stage = importlib.import_module(f"railsight.stages.{name}").STAGE
+    with _progress_bar() as bar:
+        rep = run_stage(stage, proj, proj.settings(), RichStageProgress(bar, name), force=force)
+    _print_reports([rep])
+    return rep
+
+
+@app.command()
+def study(
+    out_dir: Annotated[Path, typer.Argument(help="Study folder (an existing one is resumed: finished runs are not redone).")],
+    speeds: Annotated[str, typer.Option(help="Train speeds in km/h, comma-separated.")] = "10,20,30,40",
+    overlaps: Annotated[str, typer.Option(help="Key-frame overlaps, comma-separated (0.5..0.99).")] = "0.85,0.90,0.95",
+    preset: Annotated[str, typer.Option(help="Simulated scenario (see 'railsight simulate --help').")] = "demo",
+    length_m: Annotated[float, typer.Option("--length-m", help="Corridor length per run in metres (short keeps the study practical).")] = 40.0,
+    seed: Annotated[Optional[int], typer.Option(help="Random seed of the simulated campaigns.")] = None,
+    until_stage: Annotated[Optional[str], typer.Option("--until", help="Last pipeline stage to run (evaluate and report always run).")] = None,
+) -> None:
+    """Simulate and run the pipeline for every speed × overlap, and draw the paper's Fig. 5 from the runs."""
+    from railsight.study import parse_list, run_study
+
+    v = parse_list(speeds, "--speeds", 1.0, 160.0)
+    o = parse_list(overlaps, "--overlaps", 0.51, 0.98)
+    table = Table(title=f"railsight study {out_dir}")
+    for col in ("speed km/h", "overlap", "outcome", "key frames", "check point RMSE m", "rail RMSE m", "seconds"):
+        table.add_column(col, justify="right" if col not in ("outcome",) else "left")
+
+    def row(run) -> None:  # type: ignore[no-untyped-def]
+        r = run.result
+        table.add_row(f"{run.speed_kph:g}", f"{run.overlap:.2f}", run.outcome if "error" not in r else f"failed: {r['error'][:60]}",
+                      str(r.get("keyframes")), str(r.get("checkpoint_rmse_truth_m") or r.get("checkpoint_rmse_survey_m")),
+                      str(r.get("rail_rmse_m")), str(r.get("pipeline_seconds")))
+
+    with _progress_bar() as bar:
+        runs = run_study(out_dir, v, o, preset=preset, length_m=length_m, seed=seed, until_stage=until_stage,
+                         progress_for=lambda st: RichStageProgress(bar, st.name), on_run=row)
+    out.print(table)
+    out.print(f"figure: [bold]{out_dir / 'fig5.png'}[/bold]  table: {out_dir / 'study.csv'}")
+    if any(r.outcome == "failed" for r in runs):
+        raise typer.Exit(1)
 
 
 def main() -> None:

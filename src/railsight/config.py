@@ -206,6 +206,44 @@ class ReconstructSettings(_Section):
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
 
 
+class EvaluateSettings(_Section):
+    """Accuracy against the survey and, for a simulated campaign, the exact truth."""
+
+    truth: str | None = Field(
+        None, description="truth/ folder of a simulated campaign; null: the campaign's truth/ if it has one"
+    )
+    rail_line: Literal["head_centre", "running_edge"] = Field(
+        "head_centre",
+        description="what detect's rails follow: the rail-head centre line, or the running edge (surveyed points lie on running edges)",
+    )
+    rail_head_width_m: float = Field(0.072, gt=0, description="rail-head width (60E1: 72 mm); running edges lie half of it inside the head centre")
+    match_distance_m: float = Field(0.3, gt=0, description="a surveyed rail point farther than this from every detected rail counts as not found (m)")
+    buffer_m: float = Field(0.1, gt=0, description="buffer of completeness and false detections: detected and true rails closer than this match (m)")
+    corridor_half_width_m: float = Field(10.0, gt=0, description="half width of the driven corridor around the camera path where rails are expected (m)")
+    truth_step_m: float = Field(0.25, gt=0, description="spacing of the truth rail points compared with the detected rails (m)")
+    nominal_gauge_mm: float = Field(1435.0, gt=0, description="nominal gauge; survey pairs farther than 100 mm from it are not one track's rails (mm)")
+    gauge_match_m: float = Field(0.75, gt=0, description="a surveyed gauge is compared with the detected gauge point nearest to it, up to this far (m)")
+
+
+class ReportSettings(_Section):
+    """The HTML report."""
+
+    title: str = Field("railsight report", description="title of the report page")
+    image_width_px: int = Field(1400, ge=400, le=4000, description="width of the plots and the ortho overview (px)")
+    max_warnings: int = Field(20, ge=1, description="warnings listed per stage at most (the rest are counted)")
+    gauge_bands_mm: list[float] | None = Field(
+        None,
+        description="gauge deviation limits drawn as bands: [intervention low, alert low, alert high, intervention high] (mm); null: where detect's classification changes",
+    )
+
+    @field_validator("gauge_bands_mm")
+    @classmethod
+    def _check_bands(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and (len(value) != 4 or sorted(value) != list(value)):
+            raise ValueError("give four increasing numbers: intervention low, alert low, alert high, intervention high")
+        return value
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
@@ -215,6 +253,8 @@ class Settings(_Section):
     ingest: IngestSettings = Field(default_factory=IngestSettings)
     keyframes: KeyframesSettings = Field(default_factory=KeyframesSettings)
     reconstruct: ReconstructSettings = Field(default_factory=ReconstructSettings)
+    evaluate: EvaluateSettings = Field(default_factory=EvaluateSettings)
+    report: ReportSettings = Field(default_factory=ReportSettings)
 
     def section_hash(self, name: str) -> str:
         """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.

@@ -1,0 +1,140 @@
+"""Inputs for the evaluate and report tests, written exactly as the stage contracts say.
+
+A simulated campaign *without its video* (survey, GCPs, campaign.json and the
+exact truth take well under a second; rendering is what costs), a project
+pointing at it, and the later stages' outputs made from the truth with a
+known error: ``reconstruction/checkpoints.csv`` and ``detect/rails.gpkg``
+(layers ``rails``, ``centerlines``, ``gauge``, ``defects``).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString
+
+from railsight.config import settings_from_mapping
+from railsight.io.geojson import read_lines_geojson
+from railsight.io.gpkg import Layer, line_layer, point_layer, write_gpkg
+from railsight.io.table import csv_text
+from railsight.project import Project, create_project
+
+
+def write_truth_campaign(root: Path, preset: str = "test-curve", **overrides: object) -> Path:
+    """Write a campaign's survey, GCPs, campaign.json and truth/ (no video, no chessboards)."""
+    from railsight.core.lens import PAPER_HERO5
+    from railsight.sim import campaign as sc
+    from railsight.sim.motion import Motion
+    from railsight.sim.presets import campaign_spec
+    from railsight.sim.world import World
+
+    spec = campaign_spec(preset, **overrides)
+    root.mkdir(parents=True, exist_ok=True)
+    world = World(sc.world_spec_for(spec))
+    motion = Motion(world.alignment, sc.motion_spec_for(spec))
+    utc0, clock_error = sc.video_start_utc(spec)
+    sc._write_survey(root, world, spec)
+    sc._write_campaign_json(root, world, spec)
+    sc._write_truth(root, world, motion, motion.trajectory(), PAPER_HERO5.scaled(spec.image_scale), spec, utc0, clock_error)
+    return root
+
+
+def make_project(root: Path, campaign: Path, crs: str = "EPSG:32636") -> Project:
+    """A project whose inputs are the campaign's survey and GCPs (and its truth)."""
+    settings = settings_from_mapping(
+        {
+            "project": {"crs": crs},
+            "inputs": {"campaign": str(campaign), "survey": str(campaign / "survey.csv"), "gcps": str(campaign / "gcps.csv")},
+        }
+    )
+    return create_project(root, settings)
+
+
+def truth_lines(campaign: Path, name: str) -> list[tuple[np.ndarray, dict]]:
+    """The truth LineStrings of ``truth/<name>`` with their properties."""
+    return read_lines_geojson(campaign / "truth" / name)
+
+
+def shifted(coords: np.ndarray, offset_m: float) -> np.ndarray:
+    """A polyline moved sideways by ``offset_m`` (positive: to its left)."""
+    line = shapely.offset_curve(LineString(np.asarray(coords)[:, :2]), offset_m)
+    return np.asarray(line.coords)
+
+
+def write_rails_gpkg(
+    project: Project,
+    rails: list[np.ndarray],
+    track_ids: list[int],
+    sides: list[str],
+    gauge_xy: np.ndarray | None = None,
+    gauge_mm: np.ndarray | None = None,
+    status: list[str] | None = None,
+    crs: str = "EPSG:32636",
+) -> Path:
+    """``detect/rails.gpkg`` with the layers of the detect contract."""
+    layers: list[Layer] = [
+        line_layer(
+            "rails", rails,
+            {"track_id": np.array(track_ids, dtype=np.int64), "side": np.array(sides),
+             "length_m": np.array([LineString(r[:, :2]).length for r in rails])},
+        )
+    ]
+    tracks = sorted(set(track_ids))
+    centres = []
+    for t in tracks:
+        left = [r for r, tt, s in zip(rails, track_ids, sides, strict=True) if tt == t and s == "left"]
+        right = [r for r, tt, s in zip(rails, track_ids, sides, strict=True) if tt == t and s == "right"]
+        if left and right:
+            n = min(len(left[0]), len(right[0]))
+            centres.append((left[0][:n, :2] + right[0][:n, :2]) / 2)
+    if centres:
+        layers.append(line_layer("centerlines", centres, {"track_id": np.array(tracks[: len(centres)], dtype=np.int64)}))
+    if gauge_xy is not None and gauge_mm is not None and len(gauge_xy):
+        dev = np.asarray(gauge_mm) - 1435.0
+        st = status or ["ok" if -9 <= d <= 35 else "intervention" for d in dev]
+        layers.append(
+            point_layer(
+                "gauge", gauge_xy[:, 0], gauge_xy[:, 1],
+                attributes={"track_id": np.zeros(len(gauge_xy), np.int64), "chainage_m": np.arange(len(gauge_xy), dtype=float),
+                            "gauge_mm": np.asarray(gauge_mm, float), "deviation_mm": dev, "status": np.array(st)},
+            )
+        )
+        bad = [i for i, s in enumerate(st) if s != "ok"]
+        if len(bad) >= 2:
+            seg = gauge_xy[bad[0] : bad[-1] + 1]
+            layers.append(
+                line_layer("defects", [seg], {"track_id": np.zeros(1, np.int64), "from_chainage_m": np.array([float(bad[0])]),
+                                              "to_chainage_m": np.array([float(bad[-1])]),
+                                              "max_deviation_mm": np.array([float(np.max(np.abs(dev[bad])))]),
+                                              "status": np.array(["intervention"])})
+            )
+    target = project.stage_dir("detect") / "rails.gpkg"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return write_gpkg(target, layers, crs)
+
+
+def centreline_gauge_points(campaign: Path, step_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ``step_m`` on track 0's true centre line and the true gauge there (mm).
+
+    The centre line's vertices start at chainage 0, so length along it is the
+    chainage of truth/gauge.csv.
+    """
+    centre = LineString(truth_lines(campaign, "centerlines.geojson")[0][0][:, :2])
+    with (campaign / "truth" / "gauge.csv").open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["track_id"] == "0"]
+    ch = np.array([float(r["chainage_m"]) for r in rows])
+    g = np.array([float(r["gauge_mm"]) for r in rows])
+    s = np.arange(step_m, centre.length - step_m, step_m)
+    xy = shapely.get_coordinates(shapely.line_interpolate_point(centre, s))
+    return xy, np.interp(s, ch, g)
+
+
+def write_checkpoints(project: Project, rows: list[tuple[str, float, float, float]]) -> Path:
+    """``reconstruction/checkpoints.csv`` (``id, dE, dN, dh``: model minus survey)."""
+    target = project.stage_dir("reconstruction") / "checkpoints.csv"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(csv_text(["id", "dE", "dN", "dh"], ([i, f"{a:.4f}", f"{b:.4f}", f"{c:.4f}"] for i, a, b, c in rows)))
+    return target

@@ -138,3 +138,51 @@ def write_checkpoints(project: Project, rows: list[tuple[str, float, float, floa
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(csv_text(["id", "dE", "dN", "dh"], ([i, f"{a:.4f}", f"{b:.4f}", f"{c:.4f}"] for i, a, b, c in rows)))
     return target
+
+
+def write_ortho(project: Project, campaign: Path, gsd_m: float = 0.05, crs: str = "EPSG:32636") -> Path:
+    """``ortho/ortho.tif`` as the contract says (tiled, RGBA uint8, alpha 0 = no data), with the true rails drawn.
+
+    Ballast grey inside 4 m of the camera path, no data outside, the rail heads dark.
+    """
+    import cv2
+    import rasterio
+    from rasterio.transform import from_origin
+
+    with (campaign / "truth" / "poses.csv").open(newline="") as fh:
+        path = np.array([[float(r["e"]), float(r["n"])] for r in csv.DictReader(fh)])
+    e0, n0 = path.min(axis=0) - 6.0
+    e1, n1 = path.max(axis=0) + 6.0
+    w, h = int((e1 - e0) / gsd_m), int((n1 - n0) / gsd_m)
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack([(xy[:, 0] - e0) / gsd_m, (n1 - xy[:, 1]) / gsd_m]).round().astype(np.int32)
+
+    rgba = np.zeros((h, w, 4), np.uint8)
+    cv2.polylines(rgba, [px(path)], False, (150, 140, 130, 255), thickness=int(8.0 / gsd_m))
+    for coords, _ in truth_lines(campaign, "rails.geojson"):
+        cv2.polylines(rgba, [px(coords)], False, (60, 55, 50, 255), thickness=max(1, int(0.072 / gsd_m)))
+    rgba[rgba[..., 3] == 0, :3] = 0
+    target = project.stage_dir("ortho") / "ortho.tif"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    profile = {"driver": "GTiff", "width": w, "height": h, "count": 4, "dtype": "uint8", "crs": crs,
+               "transform": from_origin(e0, n1, gsd_m, gsd_m), "tiled": True, "blockxsize": 256, "blockysize": 256,
+               "compress": "deflate", "photometric": "RGB", "alpha": "YES"}
+    with rasterio.open(target, "w", **profile) as ds:
+        ds.write(np.moveaxis(rgba, -1, 0))
+    return target
+
+
+def write_early_stage_outputs(project: Project, campaign: Path, every: int = 6) -> None:
+    """``ingest/frames.csv`` and ``keyframes/keyframes.csv`` (DESIGN.md columns) from the true camera poses."""
+    with (campaign / "truth" / "poses.csv").open(newline="") as fh:
+        poses = list(csv.DictReader(fh))
+    frames = [[r["frame"], r["video_time_s"], r["utc"], r["e"], r["n"], r["h"], "0", r["speed_mps"], "0", "true"] for r in poses]
+    d = project.stage_dir("ingest")
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "frames.csv").write_text(csv_text(["frame", "video_time_s", "utc", "e", "n", "h", "heading_deg", "speed_mps", "clip", "gnss_ok"], frames))
+    keys = [[r["frame"], r["video_time_s"], f"images/{int(r['frame']):06d}.jpg", r["e"], r["n"], r["h"], "" if i == 0 else "0.9", "120"]
+            for i, r in enumerate(poses[::every])]
+    d = project.stage_dir("keyframes")
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "keyframes.csv").write_text(csv_text(["frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers"], keys))

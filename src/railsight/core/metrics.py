@@ -327,15 +327,16 @@ def gauge_from_rail_points(
     right: ArrayLike,
     nominal_m: float = 1.435,
     window_m: float = 0.1,
-    reach_m: float = 7.5,
+    reach_m: float = 12.0,
 ) -> list[GaugePair]:
     """Gauge at each left-rail survey point from the right-rail points around it.
 
     The left rail's direction comes from the point's neighbours in id order
     (:func:`order_by_id`).  The right-rail points within ``reach_m`` along
     the line are expressed as (along, across) in that frame and a parabola
-    ``across = c0 + c1 * along + c2 * along²`` is fitted (a line with two
-    points); the gauge is the distance from the point to that curve,
+    ``across = c0 + c1 * along + c2 * along²`` is fitted (at least three
+    points, on both sides of the left one: none at the ends of the survey);
+    the gauge is the distance from the point to that curve,
     ``|c0| / sqrt(1 + c1²)``.  The parabola absorbs the curvature, so the left
     and right points need not be surveyed opposite each other.
 
@@ -378,10 +379,11 @@ def gauge_from_rail_points(
             nearest = np.flatnonzero(near)[np.argmin(np.hypot(along[near], across[near]))]
             near &= np.sign(across) == np.sign(across[nearest])
             a, b = along[near], across[near]
-            if near.sum() < 2 or np.ptp(a) == 0:
+            # Three points bracketing the left one: a parabola there is exact to
+            # well under 0.1 mm; extrapolating, or a chord, is not on a curve.
+            if near.sum() < 3 or a.min() > 0 or a.max() < 0:
                 continue
-            deg = 2 if near.sum() >= 3 else 1
-            coef = np.polyfit(a, b, deg)
+            coef = np.polyfit(a, b, 2)
             c0, c1 = coef[-1], coef[-2]
             gauge = abs(c0) / math.sqrt(1.0 + c1 * c1)
             if abs(gauge - nominal_m) > window_m:

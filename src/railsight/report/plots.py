@@ -70,12 +70,12 @@ def trajectory_plot(
     fig, ax = plt.subplots(figsize=size)
     e0, n0 = float(np.nanmin(path[:, 0])), float(np.nanmin(path[:, 1]))
     if speed_mps is not None and np.isfinite(speed_mps).any():
-        sc = ax.scatter(path[:, 0] - e0, path[:, 1] - n0, c=speed_mps * 3.6, s=3, cmap="viridis")
+        sc = ax.scatter(path[:, 0] - e0, path[:, 1] - n0, c=speed_mps * 3.6, s=10, cmap="viridis", zorder=3)
         fig.colorbar(sc, ax=ax, label="speed (km/h)", shrink=0.8)
     else:
         ax.plot(path[:, 0] - e0, path[:, 1] - n0, "-", lw=1, label="camera path")
     if keyframes is not None and len(keyframes):
-        ax.plot(keyframes[:, 0] - e0, keyframes[:, 1] - n0, "k+", ms=6, label="key frames")
+        ax.plot(keyframes[:, 0] - e0, keyframes[:, 1] - n0, "o", mfc="none", mec="k", mew=0.5, ms=3, label="key frames")
     markers = {"gcp": ("^", "tab:red"), "check": ("s", "tab:purple")}
     for kind, xy in control.items():
         if len(xy):
@@ -128,8 +128,11 @@ def ortho_overview(
     defects
         Coordinates of each out-of-tolerance stretch.
     """
-    xs = [c[:, 0] for c, _ in rails] + ([np.array(extent[:2])] if extent else [])
-    ys = [c[:, 1] for c, _ in rails] + ([np.array(extent[2:])] if extent else [])
+    # The view: the orthophoto's extent when there is one (rails may run beyond it), else the rails'.
+    if extent is not None:
+        xs, ys = [np.array(extent[:2])], [np.array(extent[2:])]
+    else:
+        xs, ys = [c[:, 0] for c, _ in rails], [c[:, 1] for c, _ in rails]
     e0 = float(min(np.min(x) for x in xs)) if xs else 0.0
     n0 = float(min(np.min(y) for y in ys)) if ys else 0.0
     w = float(max(np.max(x) for x in xs) - e0) if xs else 1.0
@@ -146,6 +149,8 @@ def ortho_overview(
         ax.plot(coords[:, 0] - e0, coords[:, 1] - n0, "-", color=colours.get(side, "yellow"), lw=1.2, label=label)
     for k, coords in enumerate(defects):
         ax.plot(coords[:, 0] - e0, coords[:, 1] - n0, "-", color="red", lw=5, alpha=0.6, label="defect" if k == 0 else None)
+    ax.set_xlim(0, w)
+    ax.set_ylim(0, h)
     ax.set_aspect("equal")
     ax.set_xlabel(f"E - {e0:.0f} (m)")
     ax.set_ylabel(f"N - {n0:.0f} (m)")

@@ -428,7 +428,9 @@ def _defects_section(det: _DetectData | None) -> _Section:
     if not det.defects:
         sec.text("No stretch out of tolerance.")
         return sec
-    keys = sorted({k for _, a in det.defects for k in a}, key=lambda k: (k != "track_id", k))
+    first = ("track_id", "from_chainage_m", "to_chainage_m", "max_deviation_mm", "status")
+    found = {k for _, a in det.defects for k in a}
+    keys = [k for k in first if k in found] + sorted(found - set(first))
     rows = []
     for coords, attrs in det.defects:
         row: list[Any] = []

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench clean chromium
 
 install: $(STAMP)
 
@@ -19,8 +19,18 @@ $(STAMP): requirements.lock pyproject.toml
 demo: install
 	$(BIN)/railsight demo $(DEMO_DIR) --overwrite
 
-test: install
+test: install chromium
 	$(BIN)/python -m pytest -n 2 --durations=15 tests
+
+# Headless Chromium for the report's render test: Debian's package, installed when
+# missing and we may (root with apt); otherwise that one test is skipped, saying why.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
+	    || { apt-get update >/dev/null 2>&1 && apt-get install -y --no-install-recommends chromium >/dev/null 2>&1; } \
+	    || echo "chromium could not be installed: the report's browser test will be skipped"; \
+	  else echo "chromium not found (install Debian's chromium as root): the report's browser test will be skipped"; fi; }
 
 bench: install
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

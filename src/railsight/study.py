@@ -14,7 +14,9 @@ overlap, with the time each run took.  Layout::
 
 Resumable: a combination with ``result.json`` is not redone; one with a
 ``.running`` marker and no result (interrupted) is redone from scratch, and
-so is a campaign without its ``.done`` marker.
+so is a campaign without its ``.done`` marker.  The runs on one campaign
+share its chessboards, so only the first calibrates: the others take its
+``camera.json`` (``inputs.camera``), and their times leave calibration out.
 """
 
 from __future__ import annotations
@@ -129,7 +131,19 @@ def _campaign(out_dir: Path, speed: float, sim: dict[str, Any], progress: Progre
     return folder, seconds
 
 
-def _one_run(run_dir: Path, campaign: Path, overlap: float, until: str | None, progress_for: Callable[[Stage], Progress] | None) -> dict[str, Any]:
+def _calibrated_camera(out: Path, speed: float) -> Path | None:
+    """camera.json of a finished run on the same campaign: the chessboards are the same, so is the lens."""
+    for result in sorted((out / "runs").glob(f"{_tag(speed)}_o*/{RESULT}")):
+        camera = result.parent / "project" / "calibration" / "camera.json"
+        if camera.is_file():
+            return camera
+    return None
+
+
+def _one_run(
+    run_dir: Path, campaign: Path, overlap: float, until: str | None, progress_for: Callable[[Stage], Progress] | None,
+    camera: Path | None = None,
+) -> dict[str, Any]:
     from railsight.config import settings_for_inputs
     from railsight.io.campaign import read_campaign
     from railsight.project import create_project
@@ -140,7 +154,7 @@ def _one_run(run_dir: Path, campaign: Path, overlap: float, until: str | None, p
     (run_dir / RUNNING).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ\n", time.gmtime()))
     from railsight.stages.keyframes import with_overlap
 
-    settings = with_overlap(settings_for_inputs(campaign=read_campaign(campaign)), overlap)
+    settings = with_overlap(settings_for_inputs(campaign=read_campaign(campaign), camera=camera), overlap)
     project = create_project(run_dir / "project", settings)
     t0 = time.time()
     reports = run_everything(project, progress_for=progress_for, until_stage=until)
@@ -218,7 +232,7 @@ def run_study(
                 if campaign is None:
                     campaign, sim_seconds = _campaign(out, speed, sim, progress_for(sim_stage) if progress_for else None)
                 try:
-                    result = _one_run(run_dir, campaign, overlap, until_stage, progress_for)
+                    result = _one_run(run_dir, campaign, overlap, until_stage, progress_for, _calibrated_camera(out, speed))
                 except Exception as exc:  # one failed combination must not stop the study
                     log.warning("study run %s failed: %s", _tag(speed, overlap), exc)
                     result = {"error": f"{exc.__class__.__name__}: {exc}"}

@@ -318,7 +318,7 @@ def demo(
         m = json.loads(metrics.read_text(encoding="utf-8"))
         shown = ", ".join(f"{k} {m.get(k)}" for k in ("checkpoint_rmse_m", "rail_rmse_m", "gauge_rmse_mm", "completeness"))
         out.print(f"accuracy: {shown}")
-    out.print(f"report:   [bold]{project.stage_dir('report') / 'index.html'}[/bold]")
+    out.print(f"report:   [bold]{project.stage_dir('report') / 'index.html'}[/bold]", soft_wrap=True)
 
 
 @app.command()
@@ -347,7 +347,7 @@ def report(
     _run_module_stage("report", project, force)
     from railsight.project import open_project
 
-    out.print(f"report: [bold]{open_project(project).stage_dir('report') / 'index.html'}[/bold]")
+    out.print(f"report: [bold]{open_project(project).stage_dir('report') / 'index.html'}[/bold]", soft_wrap=True)
 
 
 def _run_module_stage(name: str, project_dir: Path, force: bool):  # type: ignore[no-untyped-def]

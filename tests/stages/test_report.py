@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -122,7 +123,9 @@ def test_first_stages_only_say_not_run(tmp_path: Path) -> None:
     # Nothing changed: skipped; a stage's new output makes the report stale.
     assert run_stage(report.STAGE, project, project.settings()).outcome == "skipped"
     run_stage(evaluate.STAGE, project, project.settings())
-    assert run_stage(report.STAGE, project, project.settings()).outcome == "ran"
+    cli = subprocess.run([sys.executable, "-m", "railsight", "report", str(project.root)], capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 0, cli.stderr[-2000:]
+    assert "ran" in cli.stdout and str(project.stage_dir("report") / "index.html") in cli.stdout.replace("\n", "")
     assert NOT_RUN not in _section(_html(project), "accuracy")
 
 

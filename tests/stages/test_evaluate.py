@@ -168,3 +168,18 @@ def test_bad_checkpoints_file_is_one_line_and_keeps_the_old_result(campaign: Pat
     assert (project.stage_dir("evaluate") / "metrics.json").read_bytes() == before
     assert not [p for p in project.root.iterdir() if p.name.startswith(".evaluate")]
     shutil.rmtree(project.stage_dir("reconstruction"))
+
+
+def test_no_track_found(campaign: Path, tmp_path: Path) -> None:
+    # detect found no track: its GeoPackage has no rails layer (empty layers are not written), only centre lines elsewhere.
+    from railsight.io.gpkg import line_layer, write_gpkg
+
+    project = make_project(tmp_path / "p", campaign)
+    target = project.stage_dir("detect") / "rails.gpkg"
+    target.parent.mkdir(parents=True)
+    write_gpkg(target, [line_layer("centerlines", [np.array([[0.0, 0.0], [1.0, 1.0]])], {"track_id": np.array([0])})], "EPSG:32636")
+    rep = run_stage(evaluate.STAGE, project, project.settings())
+    m = _metrics(project)
+    assert m["completeness"] == 0.0 and m["false_detection_m"] == 0.0
+    assert m["rail_rmse_m"] is None
+    assert any("holds no rail" in w for w in rep.warnings)

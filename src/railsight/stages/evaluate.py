@@ -51,6 +51,7 @@ from railsight.core import metrics as mt
 from railsight.errors import FormatError, InputError
 from railsight.io.atomic import atomic_dir
 from railsight.io.geojson import read_lines_geojson
+from railsight.io.gpkg import Layer
 from railsight.io.layers import read_layer
 from railsight.io.survey import SurveyPoints, read_survey_csv
 from railsight.pipeline import Progress, Stage, StageResult
@@ -156,12 +157,16 @@ class _Detected:
 def _read_detected(path: Path, crs: str) -> _Detected:
     from railsight.io.layers import layer_names
 
-    rails = read_layer(path, "rails", crs)
+    names = layer_names(path)
+    if not names:
+        raise InputError(f"{path}: not a readable GeoPackage", hint="rerun 'railsight detect'")
+    # No rails layer: detect found no track (an empty layer is not written).
+    rails = read_layer(path, "rails", crs) if "rails" in names else Layer("rails", [], {})
     lines = [np.asarray(g.coords, dtype=np.float64) for g in rails.geometries]
     n = len(lines)
     track = [int(v) for v in rails.attributes.get("track_id", np.zeros(n, int))]
     side = [str(v) for v in rails.attributes.get("side", np.full(n, ""))]
-    if "gauge" in layer_names(path):
+    if "gauge" in names:
         g = read_layer(path, "gauge", crs)
         xy = np.array([[p.x, p.y] for p in g.geometries], dtype=np.float64).reshape(-1, 2)
         mm = np.asarray(g.attributes.get("gauge_mm", np.full(len(xy), np.nan)), dtype=np.float64)
@@ -260,7 +265,7 @@ def _truth_rails(
     out["expected_length_m"] = _r(total, 2)
     out["detected_length_m"] = _r(det_total, 2)
     out["correctness"] = _r(det_ok / det_total, 4) if det_total > 0 else None
-    out["false_detection_m"] = _r(det_total - det_ok, 3) if det.rails else None
+    out["false_detection_m"] = _r(det_total - det_ok, 3)
     # Gauge: the detected gauge points against the exact running-edge distance.
     edges = _truth_lines(truth / "edges.geojson")
     gauge: dict[str, Any] = {"compared": 0, "rmse_mm": None, "mean_mm": None, "max_abs_mm": None}

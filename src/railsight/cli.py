@@ -394,7 +394,7 @@ def study(
         runs = run_study(out_dir, v, o, preset=preset, length_m=length_m, seed=seed, until_stage=until_stage,
                          progress_for=lambda st: RichStageProgress(bar, st.name), on_run=row)
     out.print(table)
-    out.print(f"figure: [bold]{out_dir / 'fig5.png'}[/bold]  table: {out_dir / 'study.csv'}")
+    out.print(f"figure: [bold]{out_dir / 'fig5.png'}[/bold]  table: {out_dir / 'study.csv'}", soft_wrap=True)
     if any(r.outcome == "failed" for r in runs):
         raise typer.Exit(1)
 

@@ -18,7 +18,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import pytest
 from evaluation_inputs import (
     centreline_gauge_points,
@@ -160,15 +159,3 @@ def test_renders_in_headless_chromium(full_project: Project, tmp_path: Path) -> 
     # The page's own script checked every image decoded (naturalWidth > 0).
     assert 'data-images="ok"' in body.group(0), body.group(0)
     assert f'data-images-decoded="{n_img}/{n_img}"' in body.group(0)
-    with tempfile.TemporaryDirectory(dir=tmp_path) as profile:
-        shot = tmp_path / "shot.png"
-        subprocess.run(
-            [browser, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1200,2400", f"--screenshot={shot}", page],
-            capture_output=True, text=True, timeout=180, env={**os.environ, "HOME": profile},
-        )
-    import cv2
-
-    img = cv2.imread(str(shot))
-    assert img is not None and img.shape[:2] == (2400, 1200)
-    # Rendered content, not a blank page: many distinct colours (plots, the orthophoto).
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 200

@@ -206,6 +206,34 @@ class ReconstructSettings(_Section):
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
 
 
+class OrthoSettings(_Section):
+    """True orthophoto and surface model (DSM) of the corridor, as Cloud Optimized GeoTIFFs."""
+
+    gsd_m: float = Field(0.01, gt=0, description="ground sampling distance of ortho.tif and dsm.tif (m)")
+    half_width_m: float = Field(4.0, gt=0, description="corridor half-width either side of the camera track (m)")
+    ahead_m: float = Field(6.0, ge=0, description="the corridor goes on this far beyond the last key frame, which looks ahead (m)")
+    max_range_m: float = Field(15.0, gt=0, description="ground farther than this from a key frame is not sampled from it (m)")
+    tile_px: int = Field(512, ge=64, le=4096, description="side of a processing tile and of a GeoTIFF block (px, multiple of 16)")
+    blend_band: float = Field(
+        0.15, ge=0, le=1, description="views whose pixel footprint is within this fraction of the best view's are blended (seams)"
+    )
+    feather_px: float = Field(12.0, ge=0, description="a view's weight falls to 0 over this distance from its mask edge (image px)")
+    ground_cell_m: float = Field(0.25, gt=0, description="cell of the ground surface gridded from the sparse points (m)")
+    ground_max_above_m: float = Field(
+        0.1, gt=0, description="sparse points more than this above the local ground are not ground (rails, masts; m)"
+    )
+    rails: bool = Field(True, description="model the rail heads as raised boxes in the surface (else: ground only)")
+    gauge_m: float = Field(1.435, gt=0, description="nominal gauge between running edges (m): where to look for the rails")
+    rail_head_width_m: float = Field(0.072, gt=0, description="width of a rail head (m; 60E1: 0.072)")
+    rail_height_m: float = Field(
+        0.18, gt=0, description="rail top above the sleeper-level surface (m; 60E1 on a pad: 0.18), unless the sparse points show it"
+    )
+    rail_search_m: float = Field(0.15, gt=0, description="search the rails this far either side of their nominal place (m)")
+    rail_window_m: float = Field(2.0, gt=0, description="the rails are fitted in pieces of this length along the track (m)")
+    max_cached_images: int = Field(12, ge=2, description="decoded key frames held in memory at most")
+    quicklook_px: int = Field(1600, ge=100, description="longest side of quicklook.png (px)")
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
@@ -215,6 +243,7 @@ class Settings(_Section):
     ingest: IngestSettings = Field(default_factory=IngestSettings)
     keyframes: KeyframesSettings = Field(default_factory=KeyframesSettings)
     reconstruct: ReconstructSettings = Field(default_factory=ReconstructSettings)
+    ortho: OrthoSettings = Field(default_factory=OrthoSettings)
 
     def section_hash(self, name: str) -> str:
         """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.

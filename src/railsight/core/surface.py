@@ -1,0 +1,402 @@
+"""The 2.5-D surface of the track corridor: a track axis, the ground, and the rail heads.
+
+Everything lives in *track coordinates* of an axis fitted to the camera
+centres (the camera rides above the track): chainage ``s`` along the axis and
+lateral offset ``d`` (left positive), heights ``z`` in the model's (local)
+frame.  Gridding the ground in ``(s, d)`` keeps the surface model's size
+proportional to the corridor's length rather than to its bounding box.
+
+The surface is ``ground(s, d)`` — the sparse points, robustly gridded
+(points standing above the local ground removed, a median per cell, gaps
+filled by normalised convolution) — raised to ``rail top`` inside each rail
+head's lateral band.  The rail heads cannot come from the sparse points
+alone: a forward-moving camera triangulates features on a line parallel to
+its motion poorly, and SfM finds few features on a polished head.  So their
+height is the sleeper-level surface plus the rail height (or the raised
+sparse points where there are enough of them), and their lateral place is
+measured in the images (:func:`locate_rail_edge`, in :mod:`railsight.core.true_ortho`'s
+renderings at rail-top height, where the head shows at its true place
+whatever the lateral offset).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "GroundGrid",
+    "RailBand",
+    "TrackAxis",
+    "TrackSurface",
+    "grid_ground",
+    "locate_rail_edge",
+    "rail_top_heights",
+    "track_axis",
+]
+
+
+@dataclass(frozen=True)
+class TrackAxis:
+    """A smooth polyline with chainage, unit tangents and left normals at each vertex.
+
+    Attributes
+    ----------
+    xy
+        ``(N, 2)`` vertices, evenly spaced by ``step`` along the line.
+    s
+        ``(N,)`` chainage of each vertex (0 at the first).
+    tangent, normal
+        ``(N, 2)`` unit direction of travel and its left normal.
+    step
+        Vertex spacing (m).
+    """
+
+    xy: FloatArray
+    s: FloatArray
+    tangent: FloatArray
+    normal: FloatArray
+    step: float
+
+    @property
+    def length(self) -> float:
+        """Length of the axis (m)."""
+        return float(self.s[-1])
+
+    def to_track(self, x: NDArray, y: NDArray) -> tuple[FloatArray, FloatArray]:
+        """Chainage and lateral offset of points ``(x, y)`` (any shape); beyond the ends: extrapolated."""
+        from scipy.spatial import cKDTree
+
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        tree = getattr(self, "_tree", None)
+        if tree is None:
+            tree = cKDTree(self.xy)
+            object.__setattr__(self, "_tree", tree)
+        pts = np.stack([x.ravel(), y.ravel()], axis=1)
+        _, k = tree.query(pts)
+        rel = pts - self.xy[k]
+        s = self.s[k] + np.sum(rel * self.tangent[k], axis=1)
+        d = np.sum(rel * self.normal[k], axis=1)
+        return s.reshape(x.shape), d.reshape(x.shape)
+
+    def frame_at(self, s: NDArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Point ``(…, 2)``, tangent and normal of the axis at chainages ``s`` (linear between vertices)."""
+        s = np.asarray(s, dtype=np.float64)
+        xy = np.stack([np.interp(s, self.s, self.xy[:, i]) for i in (0, 1)], axis=-1)
+        # Extrapolate linearly beyond the ends along the end tangents.
+        lo, hi = s < self.s[0], s > self.s[-1]
+        xy[lo] = self.xy[0] + (s[lo] - self.s[0])[:, None] * self.tangent[0]
+        xy[hi] = self.xy[-1] + (s[hi] - self.s[-1])[:, None] * self.tangent[-1]
+        t = np.stack([np.interp(s, self.s, self.tangent[:, i]) for i in (0, 1)], axis=-1)
+        t /= np.linalg.norm(t, axis=-1, keepdims=True)
+        n = np.stack([-t[..., 1], t[..., 0]], axis=-1)
+        return xy, t, n
+
+    def to_world(self, s: NDArray, d: NDArray) -> tuple[FloatArray, FloatArray]:
+        """``(x, y)`` of track coordinates ``(s, d)``."""
+        xy, _, n = self.frame_at(np.asarray(s, dtype=np.float64).ravel())
+        p = xy + np.asarray(d, dtype=np.float64).ravel()[:, None] * n
+        shape = np.shape(s)
+        return p[:, 0].reshape(shape), p[:, 1].reshape(shape)
+
+
+def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behind_m: float = 2.0, ahead_m: float = 6.0) -> TrackAxis:
+    """A smooth axis through camera centres given in the order of travel.
+
+    Parameters
+    ----------
+    centres
+        ``(M, 2|3)`` camera centres (only x, y are used), in travel order.
+    smooth_m
+        Gaussian smoothing (sigma, along the line) of the centres (vibration, noise).
+    step
+        Vertex spacing of the result.
+    behind_m, ahead_m
+        Straight extensions before the first and after the last centre.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two distinct centres.
+    """
+    from scipy.ndimage import gaussian_filter1d
+
+    c = np.asarray(centres, dtype=np.float64)[:, :2]
+    seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-3])
+    c = c[keep]
+    if len(c) < 2:
+        raise ValueError("need two distinct camera centres for a track axis")
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+    coarse = 0.25
+    sc = np.arange(0.0, arc[-1] + 1e-9, coarse)
+    if sc[-1] < arc[-1]:
+        sc = np.append(sc, arc[-1])
+    xy = np.stack([np.interp(sc, arc, c[:, i]) for i in (0, 1)], axis=1)
+    sigma = smooth_m / coarse
+    if len(sc) > 3 and sigma > 0:
+        # Reflect about the ends (odd extension) so smoothing does not pull the ends inward.
+        pad = int(min(len(sc) - 1, math.ceil(3 * sigma)))
+        ext = np.concatenate([2 * xy[0] - xy[pad:0:-1], xy, 2 * xy[-1] - xy[-2 : -pad - 2 : -1]])
+        xy = gaussian_filter1d(ext, sigma, axis=0, mode="nearest")[pad : pad + len(sc)]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    t0 = (xy[1] - xy[0]) / np.linalg.norm(xy[1] - xy[0])
+    t1 = (xy[-1] - xy[-2]) / np.linalg.norm(xy[-1] - xy[-2])
+    s_new = np.arange(-behind_m, arc[-1] + ahead_m + 1e-9, step)
+    pts = np.stack([np.interp(s_new, arc, xy[:, i]) for i in (0, 1)], axis=1)
+    lo, hi = s_new < 0, s_new > arc[-1]
+    pts[lo] = xy[0] + s_new[lo, None] * t0
+    pts[hi] = xy[-1] + (s_new[hi] - arc[-1])[:, None] * t1
+    tan = np.gradient(pts, axis=0)
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    nrm = np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+    return TrackAxis(pts, s_new - s_new[0], tan, nrm, step)
+
+
+@dataclass(frozen=True)
+class GroundGrid:
+    """Ground heights on a regular ``(s, d)`` grid.
+
+    Attributes
+    ----------
+    s0, ds, d0, dd
+        Chainage and offset of the first node, and the node spacing.
+    z
+        ``(ns, nd)`` heights (float32).
+    support
+        ``(ns, nd)`` number of sparse points that fell in each cell.
+    """
+
+    s0: float
+    ds: float
+    d0: float
+    dd: float
+    z: NDArray[np.float32]
+    support: NDArray[np.int32]
+
+    def height(self, s: NDArray, d: NDArray) -> NDArray[np.float32]:
+        """Bilinear ground height at ``(s, d)`` (clamped at the grid's edges)."""
+        import cv2
+
+        s = np.asarray(s, dtype=np.float64)
+        d = np.asarray(d, dtype=np.float64)
+        if s.size == 0:
+            return np.zeros(s.shape, np.float32)
+        fi = (s - self.s0) / self.ds
+        fj = (d - self.d0) / self.dd
+        # Only the rows the points need (cv2.remap wants a source below 32767 rows).
+        i0 = int(np.clip(np.floor(np.nanmin(fi)) - 1, 0, self.z.shape[0] - 1))
+        i1 = int(np.clip(np.ceil(np.nanmax(fi)) + 2, i0 + 1, self.z.shape[0]))
+        src = np.ascontiguousarray(self.z[i0:i1])
+        mx = fj.astype(np.float32).reshape(1, -1) if s.ndim != 2 else fj.astype(np.float32)
+        my = (fi - i0).astype(np.float32).reshape(1, -1) if s.ndim != 2 else (fi - i0).astype(np.float32)
+        out = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(s.shape).astype(np.float32)
+
+
+def grid_ground(
+    s: NDArray, d: NDArray, z: NDArray, s_range: tuple[float, float], half_width: float, cell: float, max_above: float
+) -> GroundGrid:
+    """Robust ground heights from scattered points in track coordinates.
+
+    Per cell, points more than ``max_above`` above the cell's 25th-percentile
+    height (rails, masts, catenary) are dropped and the median of the rest is
+    taken; empty cells are filled by normalised Gaussian convolution with
+    growing widths (so a gap takes its neighbours' heights), and the result
+    is smoothed by one cell.
+
+    Parameters
+    ----------
+    s, d, z
+        Point coordinates (track frame) and heights.
+    s_range
+        Chainages to cover.
+    half_width
+        Offsets ``[-half_width, half_width]`` to cover.
+    cell
+        Grid spacing (m).
+    max_above
+        Points this far above their cell's low percentile are not ground.
+
+    Raises
+    ------
+    ValueError
+        If no point falls inside the grid.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    s0, s1 = s_range
+    ns = max(2, int(math.ceil((s1 - s0) / cell)) + 1)
+    nd = max(2, int(math.ceil(2 * half_width / cell)) + 1)
+    d0 = -half_width
+    i = np.rint((np.asarray(s) - s0) / cell).astype(np.int64)
+    j = np.rint((np.asarray(d) - d0) / cell).astype(np.int64)
+    zz = np.asarray(z, dtype=np.float64)
+    ok = (i >= 0) & (i < ns) & (j >= 0) & (j < nd) & np.isfinite(zz)
+    if not ok.any():
+        raise ValueError("no sparse point lies inside the corridor")
+    flat = i[ok] * nd + j[ok]
+    zz = zz[ok]
+    order = np.lexsort((zz, flat))
+    flat, zz = flat[order], zz[order]
+    starts = np.flatnonzero(np.concatenate([[True], flat[1:] != flat[:-1]]))
+    ends = np.concatenate([starts[1:], [len(flat)]])
+    value = np.full(ns * nd, np.nan)
+    support = np.zeros(ns * nd, np.int32)
+    for a, b in zip(starts, ends, strict=True):
+        seg = zz[a:b]  # sorted
+        low = seg[int(0.25 * (len(seg) - 1))]
+        seg = seg[seg <= low + max_above]
+        value[flat[a]] = float(np.median(seg))
+        support[flat[a]] = len(seg)
+    value = value.reshape(ns, nd)
+    have = np.isfinite(value)
+    filled = np.where(have, value, 0.0)
+    weight = have.astype(np.float64)
+    out = filled.copy()
+    missing = ~have
+    for sigma in (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0):
+        if not missing.any():
+            break
+        num = gaussian_filter(filled, sigma, mode="nearest")
+        den = gaussian_filter(weight, sigma, mode="nearest")
+        fill = missing & (den > 1e-6)
+        out[fill] = num[fill] / den[fill]
+        missing &= ~fill
+    if missing.any():
+        out[missing] = float(np.median(value[have]))
+    out = gaussian_filter(out, 1.0, mode="nearest")
+    return GroundGrid(float(s0), float(cell), float(d0), float(cell), out.astype(np.float32), support.reshape(ns, nd))
+
+
+def rail_top_heights(
+    s: NDArray, d: NDArray, z: NDArray, stations: NDArray, ground: GroundGrid, inner: float, head: float,
+    rail_height: float, window: float, min_points: int = 8,
+) -> FloatArray:
+    """Rail-top height at each station: the raised sparse points over the heads, else sleeper level + ``rail_height``.
+
+    Sleeper level is the 85th percentile of the points between the rails
+    (sleeper tops stand a few centimetres above the ballast); raised points
+    are those within the head bands ``inner .. inner + head`` standing at
+    least half the rail height above it.  Stations without enough of either
+    take the median of the others (the grade is smooth).
+    """
+    s = np.asarray(s)
+    d = np.asarray(d)
+    z = np.asarray(z)
+    out = np.full(len(stations), np.nan)
+    for k, sk in enumerate(stations):
+        near = np.abs(s - sk) <= window / 2
+        mid = near & (np.abs(d) < inner - 0.05)
+        if mid.sum() >= min_points:
+            sleeper = float(np.percentile(z[mid], 85))
+        else:
+            sleeper = float(ground.height(np.array([sk]), np.array([0.0]))[0])
+        on_head = near & (np.abs(d) >= inner - 0.01) & (np.abs(d) <= inner + head + 0.01) & (z > sleeper + 0.5 * rail_height)
+        if on_head.sum() >= min_points:
+            out[k] = float(np.median(z[on_head]))
+        else:
+            out[k] = sleeper + rail_height
+    bad = ~np.isfinite(out)
+    if bad.all():
+        out[:] = 0.0
+    elif bad.any():
+        out[bad] = np.interp(np.asarray(stations)[bad], np.asarray(stations)[~bad], out[~bad])
+    return out
+
+
+def locate_rail_edge(profile: NDArray, step: float, offsets0: float, head: float, outward: int) -> tuple[float, float]:
+    """Running-edge offset of a rail head in a cross-track intensity profile.
+
+    The head is a band ``head`` wide that differs in brightness from both of
+    its sides; the score of a candidate running edge ``e`` is the difference
+    of the profile's derivative at ``e`` and at ``e + head`` (outward), which
+    peaks when both edges of the band sit on the candidate's.  Sub-sample
+    position by a parabola through the peak.
+
+    Parameters
+    ----------
+    profile
+        Intensities at offsets ``offsets0 + step * k`` (k = 0 …).
+    step
+        Sample spacing (m).
+    offsets0
+        Offset of the first sample.
+    head
+        Width of the head (m).
+    outward
+        +1 when offsets grow outward from the track centre (left rail), -1 when they shrink (right rail).
+
+    Returns
+    -------
+    tuple
+        (running-edge offset, score); NaN offset where the profile is too short or flat.
+    """
+    p = np.asarray(profile, dtype=np.float64)
+    n = len(p)
+    w = int(round(head / step))
+    if n < w + 5 or not np.all(np.isfinite(p)):
+        return math.nan, 0.0
+    g = np.gradient(p)
+    # In the outward direction: the inner edge of a bright head rises, its outer edge falls.
+    if outward < 0:
+        g = -g[::-1]
+    score = np.abs(g[: n - w] - g[w:])
+    k = int(np.argmax(score[1:-1])) + 1
+    a, b, c = score[k - 1], score[k], score[k + 1]
+    den = a - 2 * b + c
+    frac = 0.5 * (a - c) / den if den < 0 else 0.0
+    pos = k + float(np.clip(frac, -0.5, 0.5))
+    if outward < 0:
+        pos = (n - 1) - pos
+    return offsets0 + step * pos, float(b)
+
+
+@dataclass(frozen=True)
+class RailBand:
+    """One rail head: running-edge and outer-edge offsets and top height along the axis.
+
+    Attributes
+    ----------
+    s
+        Stations (chainage).
+    inner, outer
+        Lateral offsets of the running edge and the outer head edge at the stations.
+    top
+        Height of the head's top at the stations.
+    """
+
+    s: FloatArray
+    inner: FloatArray
+    outer: FloatArray
+    top: FloatArray
+
+    def at(self, s: NDArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(low offset, high offset, top height) of the band at chainages ``s``."""
+        a = np.interp(s, self.s, np.minimum(self.inner, self.outer))
+        b = np.interp(s, self.s, np.maximum(self.inner, self.outer))
+        return a, b, np.interp(s, self.s, self.top)
+
+
+@dataclass(frozen=True)
+class TrackSurface:
+    """The corridor's surface model: axis, ground grid and rail heads."""
+
+    axis: TrackAxis
+    ground: GroundGrid
+    rails: tuple[RailBand, ...]
+
+    def heights(self, s: NDArray, d: NDArray) -> NDArray[np.float32]:
+        """Surface height at track coordinates: the ground, or a rail top inside a head's band."""
+        z = self.ground.height(s, d)
+        for rail in self.rails:
+            a, b, top = rail.at(s)
+            inside = (d >= a) & (d <= b)
+            z = np.where(inside, top.astype(np.float32), z)
+        return z

@@ -1,0 +1,548 @@
+"""The ``ortho`` stage: a true orthophoto and a surface model of the corridor, as Cloud Optimized GeoTIFFs.
+
+Reads ``reconstruction/`` (``sparse/<i>`` COLMAP models in local coordinates,
+``georef.json``'s ``crs`` and ``origin``) and ``keyframes/`` (the undistorted
+key-frame images, their masks, ``keyframes.csv`` for the order of travel).
+Writes ``ortho/``:
+
+``ortho.tif``
+    RGBA ``uint8`` COG in the project CRS at ``ortho.gsd_m``: band 4 is alpha
+    (0 = no data: outside the corridor, or ground no key frame saw), DEFLATE,
+    512 px blocks, internal overviews.
+``dsm.tif``
+    ``float32`` heights (project CRS) of the surface the ortho was projected
+    on, same grid, nodata -9999 outside the corridor.
+``quicklook.png``
+    The ortho downsampled (from its overviews) to ``ortho.quicklook_px``.
+``ortho.json``
+    Grid, settings, the fitted rails, footprint statistics, coverage, timings.
+
+How:
+
+1. The corridor: a smooth axis through the camera centres (the camera rides
+   above the track), ``ortho.half_width_m`` either side, from the first key
+   frame to ``ortho.ahead_m`` beyond the last.
+2. The surface (:mod:`railsight.core.surface`): the sparse points gridded in
+   track coordinates (robust median per cell, gaps filled), plus the two rail
+   heads as raised bands at rail-top height.  Their height: the raised sparse
+   points over the heads where there are enough of them, else the
+   sleeper-level surface + ``ortho.rail_height_m``.  Their lateral place:
+   measured in strips rendered at rail-top height across the nominal place
+   (± ``ortho.rail_search_m``), where the head shows at its true offset; the
+   edge pair of a band ``rail_head_width_m`` wide is located to a fraction of
+   a sample and smoothed along the line.  This is what keeps a 0.18 m rail
+   from moving ≈ 5 cm outward.
+3. Tiles of ``ortho.tile_px`` cells, in the order of travel: every cell's
+   surface point is sampled from the key frame that sees it with the finest
+   pixel footprint (not hidden by a rail, inside the key frame's mask),
+   blended with the near-best ones and feathered at mask edges
+   (:mod:`railsight.core.true_ortho`).  Each tile goes straight to the two
+   GeoTIFFs (:mod:`railsight.io.cog`), so memory does not grow with the
+   corridor's length; decoded key frames are held in a small LRU cache.
+
+A GSD finer than half the median best footprint (the images hold no more
+detail) gives a warning naming the finest sensible one.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import OrthoSettings, Settings
+from railsight.core.surface import (
+    RailBand,
+    TrackAxis,
+    TrackSurface,
+    grid_ground,
+    locate_rail_edge,
+    rail_top_heights,
+    track_axis,
+)
+from railsight.core.true_ortho import RailOccluder, View, footprints, mask_feather, render_tile
+from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
+from railsight.io.atomic import atomic_dir
+from railsight.io.colmap_model import read_keyframes_csv
+from railsight.pipeline import Progress, Stage, StageResult
+from railsight.project import Project
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DSM_NODATA", "STAGE", "require_reconstruction", "run", "with_gsd"]
+
+#: Nodata value of dsm.tif.
+DSM_NODATA = -9999.0
+#: COLMAP pixel coordinates = OpenCV pixel coordinates + this (see the reconstruct stage).
+COLMAP_PIXEL_OFFSET = 0.5
+
+
+def with_gsd(settings: Settings, gsd_m: float) -> Settings:
+    """``settings`` with ``ortho.gsd_m`` replaced (the file is not touched).
+
+    Raises
+    ------
+    ParameterError
+        If ``gsd_m`` is not a positive number.
+    """
+    if not (isinstance(gsd_m, (int, float)) and math.isfinite(gsd_m) and gsd_m > 0):
+        raise ParameterError(f"--gsd {gsd_m}: the ground sampling distance must be a positive number of metres", hint="e.g. --gsd 0.01")
+    section = OrthoSettings.model_validate({**settings.ortho.model_dump(), "gsd_m": float(gsd_m)})
+    return settings.model_copy(update={"ortho": section})
+
+
+def require_reconstruction(project: Project) -> Path:
+    """The reconstruction folder, or a :class:`ProjectError` saying how to make it."""
+    rdir = project.stage_dir("reconstruction")
+    if not (rdir / "georef.json").is_file() or not (rdir / "sparse").is_dir():
+        raise ProjectError(
+            f"{rdir}: no reconstruction yet (georef.json and sparse/ missing)",
+            hint=f"run 'railsight reconstruct {project.root}' first",
+        )
+    return rdir
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class _Model:
+    views: list[View]
+    points: NDArray[np.float64]  # (N, 3) local
+    origin: NDArray[np.float64]
+    crs: str
+
+
+def _read_model(project: Project) -> _Model:
+    import pycolmap
+
+    rdir = require_reconstruction(project)
+    try:
+        georef = json.loads((rdir / "georef.json").read_text(encoding="utf-8"))
+        origin = np.asarray(georef["origin"], dtype=np.float64).reshape(3)
+        crs = str(georef["crs"])
+    except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{rdir / 'georef.json'}: unreadable ({exc.__class__.__name__})", hint="rerun 'railsight reconstruct --force'") from None
+    rows = read_keyframes_csv(project.stage_dir("keyframes") / "keyframes.csv")
+    order = {r["image"]: i for i, r in enumerate(rows)}
+    views: dict[str, View] = {}
+    points = []
+    models = sorted(p for p in (rdir / "sparse").iterdir() if p.is_dir() and (p / "images.bin").is_file())
+    if not models:
+        raise ProjectError(f"{rdir / 'sparse'}: holds no model", hint=f"rerun 'railsight reconstruct {project.root} --force'")
+    for path in models:
+        rec = pycolmap.Reconstruction(str(path))
+        for img in rec.images.values():
+            if not img.has_pose or img.name in views or img.name not in order:
+                continue
+            cam = rec.cameras[img.camera_id]
+            k = np.asarray(cam.calibration_matrix(), dtype=np.float64).copy()
+            k[0, 2] -= COLMAP_PIXEL_OFFSET
+            k[1, 2] -= COLMAP_PIXEL_OFFSET
+            m = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
+            views[img.name] = View(img.name, k, m[:, :3].copy(), m[:, 3].copy(), int(cam.width), int(cam.height))
+        points.extend(p.xyz for p in rec.points3D.values())
+    if len(views) < 2:
+        raise ProcessingError(f"{rdir}: fewer than two registered key frames; nothing to project", hint="check the reconstruction")
+    ordered = sorted(views.values(), key=lambda v: order[v.name])
+    return _Model(ordered, np.asarray(points, dtype=np.float64).reshape(-1, 3), origin, crs)
+
+
+class _Images:
+    """Key-frame images (decoded on demand, LRU-cached) and their feather weights (one per distinct mask)."""
+
+    def __init__(self, kf_dir: Path, views: list[View], cfg: OrthoSettings) -> None:
+        self.kf_dir = kf_dir
+        self.views = views
+        self.cfg = cfg
+        self.image = functools.lru_cache(maxsize=cfg.max_cached_images)(self._load)
+        self._feathers: dict[bytes, NDArray[np.float32]] = {}
+        self._feather_of: dict[int, NDArray[np.float32]] = {}
+
+    def _load(self, i: int) -> NDArray[np.uint8]:
+        v = self.views[i]
+        path = self.kf_dir / v.name
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(f"{path}: missing or unreadable key frame", hint="rerun 'railsight keyframes --force'")
+        if img.shape[:2] != (v.height, v.width):
+            raise InputError(f"{path}: is {img.shape[1]}x{img.shape[0]} but the model's camera is {v.width}x{v.height}")
+        return img
+
+    def feather(self, i: int) -> NDArray[np.float32]:
+        """Feather weights of view ``i``'s mask (key frames of one video share one mask: computed once)."""
+        got = self._feather_of.get(i)
+        if got is not None:
+            return got
+        v = self.views[i]
+        mpath = self.kf_dir / "masks" / (Path(v.name).name + ".png")
+        if mpath.is_file():
+            data = mpath.read_bytes()
+        else:
+            # No mask: the picture is where the image is not black.
+            data = b"image:" + v.name.encode()
+        fw = self._feathers.get(data)
+        if fw is None:
+            if mpath.is_file():
+                mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+                if mask is None or mask.shape != (v.height, v.width):
+                    raise InputError(f"{mpath}: unreadable or not the size of its key frame", hint="rerun 'railsight keyframes --force'")
+                valid = mask > 127
+            else:
+                valid = np.any(self.image(i) > 0, axis=2)
+            fw = mask_feather(valid, self.cfg.feather_px)
+            self._feathers[data] = fw
+        self._feather_of[i] = fw
+        return fw
+
+
+# --------------------------------------------------------------------------- surface model
+
+
+def _candidates(views: list[View], centre: NDArray, radius: float) -> list[int]:
+    """Views whose camera is within ``radius`` (horizontally) of ``centre`` and which look towards it."""
+    out = []
+    for i, v in enumerate(views):
+        c = v.center
+        rel = np.array([centre[0] - c[0], centre[1] - c[1]])
+        if np.hypot(*rel) <= radius and (v.R[2, 0] * rel[0] + v.R[2, 1] * rel[1]) > -radius * 0.25:
+            out.append(i)
+    return out
+
+
+def _fit_rails(
+    axis: TrackAxis, s_pts: NDArray, d_pts: NDArray, z_pts: NDArray, ground: Any, model: _Model, images: _Images,
+    cfg: OrthoSettings, s_range: tuple[float, float], progress: Progress,
+) -> tuple[tuple[RailBand, ...], dict[str, Any]]:
+    """Rail heads: top heights from the points, running edges measured in rail-top strips."""
+    half = 0.5 * cfg.gauge_m
+    head = cfg.rail_head_width_m
+    step_s = 0.5 * cfg.rail_window_m
+    stations = np.arange(s_range[0] + 0.5 * step_s, s_range[1], step_s)
+    if len(stations) < 2:
+        stations = np.array([s_range[0], s_range[1]])
+    top = rail_top_heights(s_pts, d_pts, z_pts, stations, ground, half, head, cfg.rail_height_m, cfg.rail_window_m)
+    samp = 0.004  # across the track: a fraction of the head width
+    along = max(cfg.gsd_m * 2, 0.02)
+    bands: list[RailBand] = []
+    report: dict[str, Any] = {"stations": stations.round(3).tolist(), "top_local_m": top.round(4).tolist()}
+    progress.start(float(2 * len(stations)), "rail heads")
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        lo = sign * half - cfg.rail_search_m
+        hi = sign * half + cfg.rail_search_m
+        if sign < 0:
+            lo, hi = sign * half - cfg.rail_search_m - head, sign * half + cfg.rail_search_m
+        else:
+            hi = sign * half + cfg.rail_search_m + head
+        dd = np.arange(lo, hi + 1e-9, samp)
+        edges = np.full(len(stations), np.nan)
+        scores = np.zeros(len(stations))
+        for k, st in enumerate(stations):
+            ss = np.arange(st - 0.5 * cfg.rail_window_m, st + 0.5 * cfg.rail_window_m, along)
+            S, D = np.meshgrid(ss, dd, indexing="ij")
+            x, y = axis.to_world(S, D)
+            z = np.full(S.shape, top[k], np.float32)
+            cand = _candidates(model.views, np.array([float(np.mean(x)), float(np.mean(y))]), cfg.max_range_m + cfg.rail_window_m)
+            res = render_tile(x.astype(np.float32), y.astype(np.float32), z, model.views, cand, images.image, images.feather,
+                              cfg.max_range_m, 0.0, coarse=4)
+            progress.advance(1)
+            if not res.alpha.any():
+                continue
+            grey = cv2.cvtColor(np.clip(res.bgr, 0, 255).astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float64)
+            ok = res.alpha.all(axis=1)  # rows (along-track positions) seen across the whole strip
+            if ok.sum() < 5:
+                continue
+            profile = np.median(grey[ok], axis=0)
+            edge, score = locate_rail_edge(profile, samp, float(dd[0]), head, +1 if sign > 0 else -1)
+            edges[k], scores[k] = edge, score
+        # Robust smoothing along the line: outliers (a target, a shadow) against the running median.
+        good = np.isfinite(edges) & (scores > 0)
+        if good.sum() >= 3:
+            from scipy.ndimage import median_filter
+
+            filled = np.interp(stations, stations[good], edges[good])
+            med = median_filter(filled, size=min(5, len(filled)), mode="nearest")
+            good &= np.abs(edges - med) <= 0.02
+        if good.sum() >= 1:
+            inner = np.interp(stations, stations[good], edges[good])
+        else:
+            inner = np.full(len(stations), sign * half)
+        outer = inner + sign * head
+        bands.append(RailBand(stations, inner, outer, top))
+        report[side] = {"running_edge_m": np.round(inner, 4).tolist(), "measured": int(good.sum()), "score": np.round(scores, 2).tolist()}
+    return tuple(bands), report
+
+
+def _surface(model: _Model, images: _Images, cfg: OrthoSettings, progress: Progress) -> tuple[TrackSurface, tuple[float, float], dict[str, Any]]:
+    centres = np.array([v.center for v in model.views])
+    try:
+        axis = track_axis(centres, ahead_m=cfg.ahead_m + 1.0, behind_m=2.0)
+    except ValueError:
+        raise ProcessingError("the key frames' cameras do not move; no corridor to map", hint="check the reconstruction") from None
+    s_cam, _ = axis.to_track(centres[:, 0], centres[:, 1])
+    s_range = (float(np.min(s_cam)), float(np.max(s_cam)) + cfg.ahead_m)
+    width = cfg.half_width_m + 0.5
+    if len(model.points):
+        sp, dp = axis.to_track(model.points[:, 0], model.points[:, 1])
+        zp = model.points[:, 2]
+        keep = (np.abs(dp) <= width + 1.0) & (sp >= s_range[0] - 2) & (sp <= s_range[1] + 2)
+        sp, dp, zp = sp[keep], dp[keep], zp[keep]
+    else:
+        sp = dp = zp = np.zeros(0)
+    if len(sp) < 10:
+        raise ProcessingError(
+            f"only {len(sp)} sparse point(s) inside the corridor; no surface to project on",
+            hint="check the reconstruction, or widen ortho.half_width_m",
+        )
+    ground = grid_ground(sp, dp, zp, (s_range[0] - 1, s_range[1] + 1), width, cfg.ground_cell_m, cfg.ground_max_above_m)
+    rails: tuple[RailBand, ...] = ()
+    report: dict[str, Any] = {"points": int(len(sp))}
+    if cfg.rails:
+        rails, report["rails"] = _fit_rails(axis, sp, dp, zp, ground, model, images, cfg, s_range, progress)
+    return TrackSurface(axis, ground, rails), s_range, report
+
+
+# --------------------------------------------------------------------------- grid and tiles
+
+
+@dataclass(frozen=True)
+class _Grid:
+    x0: float  # absolute easting of the left edge
+    y0: float  # absolute northing of the top edge
+    gsd: float
+    width: int
+    height: int
+
+
+def _grid(surface: TrackSurface, s_range: tuple[float, float], origin: NDArray, cfg: OrthoSettings) -> tuple[_Grid, Any]:
+    import shapely
+
+    ss = np.arange(s_range[0], s_range[1] + 0.5, 0.5)
+    xl, yl = surface.axis.to_world(ss, np.full_like(ss, cfg.half_width_m))
+    xr, yr = surface.axis.to_world(ss, np.full_like(ss, -cfg.half_width_m))
+    ring = np.concatenate([np.stack([xl, yl], 1), np.stack([xr, yr], 1)[::-1]])
+    poly = shapely.make_valid(shapely.Polygon(ring + origin[:2]))
+    minx, miny, maxx, maxy = poly.bounds
+    g = cfg.gsd_m
+    x0, y1 = math.floor(minx / g) * g, math.ceil(maxy / g) * g
+    w = int(math.ceil((maxx - x0) / g))
+    h = int(math.ceil((y1 - miny) / g))
+    return _Grid(x0, y1, g, w, h), poly
+
+
+def _finest_gsd(surface: TrackSurface, s_range: tuple[float, float], views: list[View], cfg: OrthoSettings) -> float:
+    """Half the median best pixel footprint over the corridor (finer GSDs add no detail)."""
+    ss = np.arange(s_range[0], s_range[1], 1.0)
+    dd = np.linspace(-cfg.half_width_m, cfg.half_width_m, 9)
+    S, D = np.meshgrid(ss, dd, indexing="ij")
+    x, y = surface.axis.to_world(S, D)
+    z = surface.heights(S, D)
+    best = np.full(S.shape, np.inf, np.float32)
+    for v in views:
+        fp, _, _ = footprints(v, x.astype(np.float32), y.astype(np.float32), z, cfg.max_range_m)
+        best = np.minimum(best, fp)
+    seen = np.isfinite(best)
+    return float(0.5 * np.median(best[seen])) if seen.any() else math.nan
+
+
+def _tile_fields(
+    surface: TrackSurface, grid: _Grid, origin: NDArray, col: int, row: int, w: int, h: int, coarse: int = 16
+) -> tuple[NDArray, ...]:
+    """Local x, y, track s, d and axis normal of a tile's cell centres (s, d, normal interpolated from a coarse grid)."""
+    g = grid.gsd
+    cx = (grid.x0 - origin[0]) + (col + np.arange(w) + 0.5) * g
+    cy = (grid.y0 - origin[1]) - (row + np.arange(h) + 0.5) * g
+    X, Y = np.meshgrid(cx, cy)
+    ci = np.unique(np.concatenate([np.arange(0, h, coarse), [h - 1]]))
+    cj = np.unique(np.concatenate([np.arange(0, w, coarse), [w - 1]]))
+    Sc, Dc = surface.axis.to_track(X[np.ix_(ci, cj)], Y[np.ix_(ci, cj)])
+    _, _, Nc = surface.axis.frame_at(Sc.ravel())
+    # Fractional coarse-grid coordinates of every cell; bilinear interpolation (the fields are smooth).
+    fi = np.interp(np.arange(h), ci, np.arange(len(ci))).astype(np.float32)
+    fj = np.interp(np.arange(w), cj, np.arange(len(cj))).astype(np.float32)
+    FJ, FI = np.meshgrid(fj, fi)
+    s_ref = float(Sc.mean())
+
+    def up(a: NDArray) -> NDArray[np.float32]:
+        src = np.ascontiguousarray(np.asarray(a, np.float32))
+        return cv2.remap(src, FJ, FI, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    # Chainage relative to the tile's mean keeps float32 interpolation exact to micrometres.
+    S = up(Sc - s_ref).astype(np.float64) + s_ref
+    D = up(Dc)
+    n0 = up(Nc[:, 0].reshape(Sc.shape))
+    n1 = up(Nc[:, 1].reshape(Sc.shape))
+    return X.astype(np.float32), Y.astype(np.float32), S, D, np.stack([n0, n1])
+
+
+def _tiles(grid: _Grid, poly: Any, surface: TrackSurface, origin: NDArray, tile: int) -> list[tuple[int, int, int, int]]:
+    """Tiles (col, row, w, h) that meet the corridor, in the order of travel."""
+    import shapely
+
+    out = []
+    for row in range(0, grid.height, tile):
+        for col in range(0, grid.width, tile):
+            w, h = min(tile, grid.width - col), min(tile, grid.height - row)
+            x0 = grid.x0 + col * grid.gsd
+            y1 = grid.y0 - row * grid.gsd
+            if poly.intersects(shapely.box(x0, y1 - h * grid.gsd, x0 + w * grid.gsd, y1)):
+                out.append((col, row, w, h))
+    centres = np.array([[grid.x0 + (c + w / 2) * grid.gsd - origin[0], grid.y0 - (r + h / 2) * grid.gsd - origin[1]] for c, r, w, h in out])
+    if len(out):
+        s, _ = surface.axis.to_track(centres[:, 0], centres[:, 1])
+        out = [out[i] for i in np.argsort(s, kind="stable")]
+    return out
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Render ``ortho/ortho.tif``, ``ortho/dsm.tif`` and a quick look; see the module docstring.
+
+    Raises
+    ------
+    ProjectError
+        No reconstruction yet.
+    ParameterError
+        ``ortho.gsd_m`` not positive.
+    ProcessingError
+        Nothing to project (no motion, no points in the corridor).
+    """
+    from railsight.io.cog import CogWriter, RasterSpec
+
+    started = time.time()
+    cfg = settings.ortho
+    if not (math.isfinite(cfg.gsd_m) and cfg.gsd_m > 0):
+        raise ParameterError(f"ortho.gsd_m {cfg.gsd_m}: must be a positive number of metres", hint="e.g. 0.01")
+    if cfg.tile_px % 16:
+        raise ParameterError(f"ortho.tile_px {cfg.tile_px}: must be a multiple of 16 (a GeoTIFF block)", hint="e.g. 512")
+    model = _read_model(project)
+    images = _Images(project.stage_dir("keyframes"), model.views, cfg)
+    warnings: list[str] = []
+    surface, s_range, surf_report = _surface(model, images, cfg, progress)
+    t_surface = time.time() - started
+    finest = _finest_gsd(surface, s_range, model.views, cfg)
+    if math.isfinite(finest) and cfg.gsd_m < finest:
+        sensible = math.ceil(finest * 1000) / 1000
+        warnings.append(
+            f"ortho.gsd_m {cfg.gsd_m:g} m is finer than the key frames support (median best pixel footprint "
+            f"{2 * finest:.4f} m); the finest sensible GSD is about {sensible:g} m"
+        )
+    grid, poly = _grid(surface, s_range, model.origin, cfg)
+    from affine import Affine
+
+    transform = Affine(grid.gsd, 0.0, grid.x0, 0.0, -grid.gsd, grid.y0)
+    tiles = _tiles(grid, poly, surface, model.origin, cfg.tile_px)
+    out_dir = project.stage_dir(STAGE.folder)
+    o_spec = RasterSpec(grid.width, grid.height, transform, model.crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], cfg.tile_px)
+    d_spec = RasterSpec(grid.width, grid.height, transform, model.crs, 1, "float32", DSM_NODATA, ["gray"], cfg.tile_px)
+    radius = cfg.max_range_m + cfg.tile_px * grid.gsd
+    covered = 0
+    inside = 0
+    fp_sum = 0.0
+    t0 = time.time()
+    clock = {"fields_s": 0.0, "render_s": 0.0, "write_s": 0.0}
+    with atomic_dir(out_dir) as tmp:
+        progress.start(float(len(tiles)), "tiles")
+        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
+            for col, row, w, h in tiles:
+                ta = time.time()
+                X, Y, S, D, N = _tile_fields(surface, grid, model.origin, col, row, w, h)
+                corridor = (np.abs(D) <= cfg.half_width_m) & (S >= s_range[0]) & (S <= s_range[1])
+                if not corridor.any():
+                    progress.advance(1)
+                    continue
+                Z = surface.heights(S, D)
+                occ = []
+                for band in surface.rails:
+                    a, b, top = band.at(S)
+                    occ.append(RailOccluder(a.astype(np.float32), b.astype(np.float32), top.astype(np.float32)))
+                centre = np.array([float(X[h // 2, w // 2]), float(Y[h // 2, w // 2])])
+                cand = _candidates(model.views, centre, radius)
+                tb = time.time()
+                res = render_tile(X, Y, Z, model.views, cand, images.image, images.feather, cfg.max_range_m,
+                                  cfg.blend_band, D, N, occ, valid=corridor)
+                tc = time.time()
+                alpha = res.alpha & corridor
+                rgba = np.zeros((4, h, w), np.uint8)
+                rgba[:3] = np.moveaxis(np.clip(np.rint(res.bgr[..., ::-1]), 0, 255).astype(np.uint8), 2, 0)
+                rgba[:3, ~alpha] = 0
+                rgba[3] = alpha.astype(np.uint8) * 255
+                ortho_w.write(col, row, rgba)
+                dsm_w.write(col, row, np.where(corridor, Z + np.float32(model.origin[2]), np.float32(DSM_NODATA)))
+                clock["fields_s"] += tb - ta
+                clock["render_s"] += tc - tb
+                clock["write_s"] += time.time() - tc
+                covered += int(alpha.sum())
+                inside += int(corridor.sum())
+                fp_sum += float(np.nansum(np.where(alpha, res.footprint, 0.0)))
+                progress.advance(1)
+            tf = time.time()
+        clock["finish_cogs_s"] = time.time() - tf
+        _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
+        t_tiles = time.time() - t0
+        seconds = time.time() - started
+        length = s_range[1] - s_range[0]
+        coverage = covered / inside if inside else 0.0
+        summary = {
+            "gsd_m": cfg.gsd_m,
+            "width_px": grid.width,
+            "height_px": grid.height,
+            "corridor_length_m": round(length, 3),
+            "coverage": round(coverage, 4),
+            "tiles": len(tiles),
+            "finest_sensible_gsd_m": None if not math.isfinite(finest) else round(finest, 5),
+            "mean_footprint_m": round(fp_sum / covered, 5) if covered else None,
+            "seconds": round(seconds, 3),
+            "metres_per_second": round(length / seconds, 3) if seconds > 0 else None,
+        }
+        report = {
+            **summary,
+            "crs": model.crs,
+            "origin": model.origin.tolist(),
+            "transform": list(transform)[:6],
+            "dsm_nodata": DSM_NODATA,
+            "settings": cfg.model_dump(mode="json"),
+            "surface": surf_report,
+            "timings": {"surface_s": round(t_surface, 3), "tiles_s": round(t_tiles, 3), **{k: round(v, 3) for k, v in clock.items()}},
+            "keyframes": len(model.views),
+        }
+        (tmp / "ortho.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if coverage < 0.5:
+        warnings.append(f"only {coverage:.0%} of the corridor was seen by a key frame; check ortho.half_width_m and ortho.max_range_m")
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+
+
+def _quicklook(ortho: Path, out: Path, size: int) -> None:
+    """A downsampled PNG of the ortho, read through its overviews (memory stays small)."""
+    import rasterio
+
+    with rasterio.open(ortho) as src:
+        f = max(1.0, max(src.width, src.height) / size)
+        w, h = max(1, int(round(src.width / f))), max(1, int(round(src.height / f)))
+        data = src.read(out_shape=(4, h, w), resampling=rasterio.enums.Resampling.average)
+    bgra = np.moveaxis(data[[2, 1, 0, 3]], 0, 2)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgra))
+    if ok:
+        out.write_bytes(buf.tobytes())
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    return []
+
+
+STAGE = Stage(
+    name="ortho",
+    folder="ortho",
+    section="ortho",
+    after=("reconstruct", "keyframes"),
+    inputs=_inputs,
+    run=run,
+)

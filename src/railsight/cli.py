@@ -233,6 +233,30 @@ def keyframes(
     _print_reports([report])
 
 
+@app.command()
+def ortho(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    gsd: Annotated[
+        Optional[float],
+        typer.Option("--gsd", help="Ground sampling distance in metres (default ortho.gsd_m, 0.01); overrides it for this run (the file is not changed)."),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Render the corridor's true orthophoto and surface model as COGs (ortho/ortho.tif, ortho/dsm.tif)."""
+    from railsight.pipeline import run_stage
+    from railsight.project import open_project
+    from railsight.stages import ortho as ortho_stage
+
+    proj = open_project(project)
+    settings = proj.settings()
+    if gsd is not None:
+        settings = ortho_stage.with_gsd(settings, gsd)
+    ortho_stage.require_reconstruction(proj)
+    with _progress_bar() as bar:
+        report = run_stage(ortho_stage.STAGE, proj, settings, RichStageProgress(bar, "ortho"), force=force)
+    _print_reports([report])
+
+
 def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
     from railsight.pipeline import run_stage, stage_by_name
     from railsight.project import open_project

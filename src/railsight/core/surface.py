@@ -114,7 +114,7 @@ def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behi
     centres
         ``(M, 2|3)`` camera centres (only x, y are used), in travel order.
     smooth_m
-        Gaussian smoothing (sigma, along the line) of the centres (vibration, noise).
+        Half-width of the local quadratic (Savitzky-Golay) smoothing of the centres (vibration, noise).
     step
         Vertex spacing of the result.
     behind_m, ahead_m
@@ -125,8 +125,6 @@ def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behi
     ValueError
         Fewer than two distinct centres.
     """
-    from scipy.ndimage import gaussian_filter1d
-
     c = np.asarray(centres, dtype=np.float64)[:, :2]
     seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-3])
@@ -139,12 +137,15 @@ def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behi
     if sc[-1] < arc[-1]:
         sc = np.append(sc, arc[-1])
     xy = np.stack([np.interp(sc, arc, c[:, i]) for i in (0, 1)], axis=1)
-    sigma = smooth_m / coarse
-    if len(sc) > 3 and sigma > 0:
-        # Reflect about the ends (odd extension) so smoothing does not pull the ends inward.
-        pad = int(min(len(sc) - 1, math.ceil(3 * sigma)))
-        ext = np.concatenate([2 * xy[0] - xy[pad:0:-1], xy, 2 * xy[-1] - xy[-2 : -pad - 2 : -1]])
-        xy = gaussian_filter1d(ext, sigma, axis=0, mode="nearest")[pad : pad + len(sc)]
+    window = 2 * int(round(smooth_m / coarse)) + 1
+    if smooth_m > 0 and len(sc) > 5:
+        from scipy.signal import savgol_filter
+
+        # A local quadratic fit: smooths vibration and noise without cutting the corners of a curve
+        # (a Gaussian would pull the axis inward by sigma^2 / 2R), and fits the ends instead of padding them.
+        window = min(window, len(sc) - (1 - len(sc) % 2))
+        if window > 3:
+            xy = savgol_filter(xy, window, 2, axis=0, mode="interp")
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     t0 = (xy[1] - xy[0]) / np.linalg.norm(xy[1] - xy[0])
     t1 = (xy[-1] - xy[-2]) / np.linalg.norm(xy[-1] - xy[-2])
@@ -205,8 +206,9 @@ def grid_ground(
 ) -> GroundGrid:
     """Robust ground heights from scattered points in track coordinates.
 
-    Per cell, points more than ``max_above`` above the cell's 25th-percentile
-    height (rails, masts, catenary) are dropped and the median of the rest is
+    The local ground of a cell is the median, over its 5 x 5 neighbourhood, of
+    the cells' 25th-percentile heights; points more than ``max_above`` above
+    it (rails, masts, catenary) are dropped and the median of the rest is
     taken; empty cells are filled by normalised Gaussian convolution with
     growing widths (so a gap takes its neighbours' heights), and the result
     is smoothed by one cell.
@@ -247,14 +249,28 @@ def grid_ground(
     flat, zz = flat[order], zz[order]
     starts = np.flatnonzero(np.concatenate([[True], flat[1:] != flat[:-1]]))
     ends = np.concatenate([starts[1:], [len(flat)]])
+    # First pass: a low percentile per cell, then the local ground as the median of those over
+    # 5 x 5 cells, so that a cell full of mast or rail points still gets the ground of its neighbours.
+    low = np.full(ns * nd, np.nan)
+    for a, b in zip(starts, ends, strict=True):
+        low[flat[a]] = zz[a + int(0.25 * (b - a - 1))]
+    low2 = low.reshape(ns, nd)
+    pad = np.pad(low2, 2, mode="constant", constant_values=np.nan)
+    shifted = np.stack([pad[i : i + ns, j : j + nd] for i in range(5) for j in range(5)])
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            local = np.nanmedian(shifted, axis=0).ravel()
     value = np.full(ns * nd, np.nan)
     support = np.zeros(ns * nd, np.int32)
     for a, b in zip(starts, ends, strict=True):
-        seg = zz[a:b]  # sorted
-        low = seg[int(0.25 * (len(seg) - 1))]
-        seg = seg[seg <= low + max_above]
-        value[flat[a]] = float(np.median(seg))
-        support[flat[a]] = len(seg)
+        seg = zz[a:b]
+        seg = seg[seg <= local[flat[a]] + max_above]
+        if len(seg):
+            value[flat[a]] = float(np.median(seg))
+            support[flat[a]] = len(seg)
     value = value.reshape(ns, nd)
     have = np.isfinite(value)
     filled = np.where(have, value, 0.0)

@@ -8,9 +8,9 @@ is behind it, outside its image or its validity mask (the calibrated field),
 farther than ``max_range``, or hidden by a rail head standing between the
 point and the camera.  The best view has the smallest footprint; views whose
 footprint is within ``blend_band`` of the best one are blended with weights
-falling linearly to zero at the band's edge, times a feather weight that
-falls to zero at each view's mask edge, so seams between key frames are
-gradual rather than steps.
+falling linearly to zero at the band's edge; since a view's footprint grows
+towards its mask edge, the next view takes over there gradually, so seams
+between key frames are gradual rather than steps.
 
 The images are the key frames undistorted to a PINHOLE camera, so projection
 is ``K (R X + t)``.  Everything works on arrays of one tile; the caller
@@ -283,20 +283,22 @@ def render_tile(
             bad |= hidden_by_rails(views[i], xk, yk, zk, d.ravel()[idx], nk, occ)
         fp[bad] = np.inf
         keep = np.isfinite(fp)
-        idx, fp, u, v, fw = idx[keep], fp[keep], u[keep], v[keep], fw[keep]
+        # Effective footprint: a view counts as coarser towards its mask edge, so that near the
+        # edge the next view takes over gradually (the feather) instead of at a step.
+        idx, fp, u, v = idx[keep], fp[keep] / fw[keep], u[keep], v[keep]
         best_fp[idx] = np.minimum(best_fp[idx], fp)
-        per_view.append((i, idx, fp, u, v, fw))
+        per_view.append((i, idx, fp, u, v))
     # 3. Blend: weights fall from 1 at the best footprint to 0 at (1 + blend_band) times it.
     acc = np.zeros((h * w, 3), np.float32)
     wsum = np.zeros(h * w, np.float32)
-    for i, idx, fp, u, v, fw in per_view:
+    for i, idx, fp, u, v in per_view:
         if not len(idx):
             continue
         b = best_fp[idx]
         if blend_band > 0:
-            wt = np.clip(1.0 - (fp / b - 1.0) * np.float32(1.0 / blend_band), 0.0, 1.0) * fw
+            wt = np.clip(1.0 - (fp / b - 1.0) * np.float32(1.0 / blend_band), 0.0, 1.0)
         else:
-            wt = (fp <= b).astype(np.float32) * fw
+            wt = (fp <= b).astype(np.float32)
         sel = wt > 0
         if not sel.any():
             continue
@@ -306,5 +308,5 @@ def render_tile(
         wsum[idx] += wt
     alpha = wsum > 0
     bgr = acc / np.maximum(wsum, np.float32(1e-12))[:, None]
-    fp_out = np.where(np.isfinite(best_fp), best_fp, np.float32(np.nan)).astype(np.float32)
+    fp_out = np.where(np.isfinite(best_fp), best_fp, np.float32(np.nan)).astype(np.float32)  # effective, see above
     return TileResult(bgr.reshape(h, w, 3), alpha.reshape(h, w), fp_out.reshape(h, w), used)

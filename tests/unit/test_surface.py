@@ -1,0 +1,74 @@
+"""Surface model of the corridor: track axis, robust ground grid, rail-edge location."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from railsight.core.surface import GroundGrid, RailBand, TrackSurface, grid_ground, locate_rail_edge, track_axis
+
+
+def _arc(radius: float, length: float, step: float = 0.5) -> np.ndarray:
+    s = np.arange(0, length, step)
+    th = s / radius
+    return np.stack([radius * np.sin(th), radius * (1 - np.cos(th)), np.zeros_like(s)], axis=1)
+
+
+def test_track_axis_follows_a_curve_and_measures_offsets() -> None:
+    rng = np.random.default_rng(0)
+    centres = _arc(300.0, 60.0) + np.r_[0.003, 0.003, 0][None] * rng.standard_normal((120, 3))
+    axis = track_axis(centres, smooth_m=3.0, ahead_m=5.0, behind_m=1.0)
+    assert abs(axis.length - (60.0 - 0.5 + 6.0)) < 0.2
+    # Points 0.7175 m left of the true arc at several chainages come out at d = 0.7175.
+    s = np.array([10.0, 30.0, 50.0])
+    th = s / 300.0
+    normal = np.stack([-np.sin(th), np.cos(th)], axis=1)
+    p = np.stack([300 * np.sin(th), 300 * (1 - np.cos(th))], axis=1) + 0.7175 * normal
+    ss, dd = axis.to_track(p[:, 0], p[:, 1])
+    assert np.allclose(dd, 0.7175, atol=0.003)
+    assert np.allclose(ss - ss[0], s - s[0], atol=0.01)
+    x, y = axis.to_world(ss, dd)
+    assert np.allclose(np.stack([x, y], 1), p, atol=1e-3)
+
+
+def test_ground_grid_ignores_raised_points_and_fills_gaps() -> None:
+    rng = np.random.default_rng(1)
+    n = 4000
+    s = rng.uniform(0, 20, n)
+    d = rng.uniform(-3, 3, n)
+    z = 0.02 * s - 0.1 * np.abs(d) + rng.normal(0, 0.005, n)
+    # A mast (points up to 7 m) and a gap without points.
+    mast = np.column_stack([np.full(60, 5.0), np.full(60, 2.0), np.linspace(0, 7, 60)])
+    keep = ~((s > 12) & (s < 14))
+    s, d, z = np.r_[s[keep], mast[:, 0]], np.r_[d[keep], mast[:, 1]], np.r_[z[keep], mast[:, 2]]
+    g = grid_ground(s, d, z, (0, 20), 3.0, 0.25, 0.1)
+    for ss, dd in ((5.0, 2.0), (13.0, 0.0), (13.0, -2.0), (8.0, 1.0)):
+        want = 0.02 * ss - 0.1 * abs(dd)
+        assert abs(float(g.height(np.array([ss]), np.array([dd]))[0]) - want) < 0.03, (ss, dd)
+
+
+def test_surface_raises_the_rail_bands() -> None:
+    axis = track_axis(np.column_stack([np.zeros(20), np.arange(20.0), np.zeros(20)]), smooth_m=0, behind_m=0, ahead_m=0)
+    ground = GroundGrid(-1.0, 0.25, -3.0, 0.25, np.full((100, 25), -0.2, np.float32), np.ones((100, 25), np.int32))
+    st = np.array([0.0, 19.0])
+    left = RailBand(st, np.full(2, 0.7175), np.full(2, 0.7895), np.zeros(2))
+    surf = TrackSurface(axis, ground, (left,))
+    z = surf.heights(np.full(4, 5.0), np.array([0.70, 0.72, 0.78, 0.80]))
+    assert np.allclose(z, [-0.2, 0.0, 0.0, -0.2])
+
+
+def test_locate_rail_edge_to_a_fraction_of_a_sample() -> None:
+    step = 0.004
+    offs = np.arange(0.55, 0.95, step)
+    for edge in (0.7175, 0.7213, 0.7301):
+        # A bright head 72 mm wide over a darker, textured ground, edges blurred over about one sample.
+        x = offs
+        head = 1 / (1 + np.exp(-(x - edge) / 0.002)) - 1 / (1 + np.exp(-(x - edge - 0.072) / 0.002))
+        prof = 120 + 10 * np.sin(97 * x) + 90 * head
+        found, score = locate_rail_edge(prof, step, float(offs[0]), 0.072, +1)
+        assert abs(found - edge) < 0.0015 and score > 0
+        # The right rail: mirrored.
+        mirrored, _ = locate_rail_edge(prof[::-1], step, -float(offs[-1]), 0.072, -1)
+        assert abs(mirrored - (-edge)) < 0.0015, (mirrored, edge)
+    assert math.isnan(locate_rail_edge(np.ones(5), step, 0.0, 0.072, 1)[0])

@@ -24,6 +24,8 @@ import csv
 import json
 import math
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -250,3 +252,20 @@ def test_gsd_finer_than_the_frames_warns(truth_project: tuple[Project, object], 
     assert warn, result.warnings
     finest = result.summary["finest_sensible_gsd_m"]
     assert 0.004 < finest < 0.05 and f"{math.ceil(finest * 1000) / 1000:g} m" in warn[0]
+
+
+def _railsight(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "railsight", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_bad_input_is_one_line(small_campaign: Path, tmp_path: Path) -> None:
+    project = tmp_path / "p"
+    assert _railsight("init", str(project), "--campaign", str(small_campaign)).returncode == 0
+    res = _railsight("ortho", str(project))
+    assert res.returncode == 4, res.stderr
+    assert "no reconstruction yet" in res.stderr and "railsight reconstruct" in res.stderr
+    assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    for bad in ("0", "-0.01"):
+        res = _railsight("ortho", str(project), "--gsd", bad)
+        assert res.returncode == 2 and "--gsd" in res.stderr and "Traceback" not in res.stderr
+    assert not (project / "ortho").exists()

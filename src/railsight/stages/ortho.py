@@ -51,6 +51,7 @@ import json
 import logging
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -226,59 +227,56 @@ def _fit_rails(
     """Rail heads: top heights from the points, running edges measured in rail-top strips."""
     half = 0.5 * cfg.gauge_m
     head = cfg.rail_head_width_m
-    step_s = 0.5 * cfg.rail_window_m
+    step_s = cfg.rail_window_m
     stations = np.arange(s_range[0] + 0.5 * step_s, s_range[1], step_s)
     if len(stations) < 2:
         stations = np.array([s_range[0], s_range[1]])
     top = rail_top_heights(s_pts, d_pts, z_pts, stations, ground, half, head, cfg.rail_height_m, cfg.rail_window_m)
     samp = 0.004  # across the track: a fraction of the head width
     along = max(cfg.gsd_m * 2, 0.02)
-    bands: list[RailBand] = []
+    sides = (("left", 1.0), ("right", -1.0))
+    # Offsets sampled across each rail: the nominal running edge +- the search, plus the head outward.
+    dds = [np.arange(half - cfg.rail_search_m, half + cfg.rail_search_m + head + 1e-9, samp)]
+    dds.append(-dds[0][::-1])
+    dd = np.concatenate(dds)
+    split = len(dds[0])
+    edges = np.full((2, len(stations)), np.nan)
+    scores = np.zeros((2, len(stations)))
     report: dict[str, Any] = {"stations": stations.round(3).tolist(), "top_local_m": top.round(4).tolist()}
-    progress.start(float(2 * len(stations)), "rail heads")
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        lo = sign * half - cfg.rail_search_m
-        hi = sign * half + cfg.rail_search_m
-        if sign < 0:
-            lo, hi = sign * half - cfg.rail_search_m - head, sign * half + cfg.rail_search_m
-        else:
-            hi = sign * half + cfg.rail_search_m + head
-        dd = np.arange(lo, hi + 1e-9, samp)
-        edges = np.full(len(stations), np.nan)
-        scores = np.zeros(len(stations))
-        for k, st in enumerate(stations):
-            ss = np.arange(st - 0.5 * cfg.rail_window_m, st + 0.5 * cfg.rail_window_m, along)
-            S, D = np.meshgrid(ss, dd, indexing="ij")
-            x, y = axis.to_world(S, D)
-            z = np.full(S.shape, top[k], np.float32)
-            cand = _candidates(model.views, np.array([float(np.mean(x)), float(np.mean(y))]), cfg.max_range_m + cfg.rail_window_m)
-            res = render_tile(x.astype(np.float32), y.astype(np.float32), z, model.views, cand, images.image, images.feather,
-                              cfg.max_range_m, 0.0, coarse=4)
-            progress.advance(1)
-            if not res.alpha.any():
-                continue
-            grey = cv2.cvtColor(np.clip(res.bgr, 0, 255).astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float64)
-            ok = res.alpha.all(axis=1)  # rows (along-track positions) seen across the whole strip
+    progress.start(float(len(stations)), "rail heads")
+    for k, st in enumerate(stations):
+        # One strip across both rails at rail-top height: the heads show at their true offsets there.
+        ss = np.arange(st - 0.5 * cfg.rail_window_m, st + 0.5 * cfg.rail_window_m, along)
+        S, D = np.meshgrid(ss, dd, indexing="ij")
+        x, y = axis.to_world(S, D)
+        z = np.full(S.shape, top[k], np.float32)
+        cand = _candidates(model.views, np.array([float(np.mean(x)), float(np.mean(y))]), cfg.max_range_m + cfg.rail_window_m)
+        res = render_tile(x.astype(np.float32), y.astype(np.float32), z, model.views, cand, images.image, images.feather,
+                          cfg.max_range_m, 0.0, coarse=4)
+        progress.advance(1)
+        if not res.alpha.any():
+            continue
+        grey = cv2.cvtColor(np.clip(res.bgr, 0, 255).astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float64)
+        for j, (cols, (_, sign)) in enumerate(zip((slice(0, split), slice(split, None)), sides, strict=True)):
+            ok = res.alpha[:, cols].all(axis=1)  # along-track positions seen across the whole rail strip
             if ok.sum() < 5:
                 continue
-            profile = np.median(grey[ok], axis=0)
-            edge, score = locate_rail_edge(profile, samp, float(dd[0]), head, +1 if sign > 0 else -1)
-            edges[k], scores[k] = edge, score
+            profile = np.median(grey[ok][:, cols], axis=0)
+            edges[j, k], scores[j, k] = locate_rail_edge(profile, samp, float(dd[cols][0]), head, +1 if sign > 0 else -1)
+    bands: list[RailBand] = []
+    for j, (side, sign) in enumerate(sides):
+        e, sc = edges[j], scores[j]
         # Robust smoothing along the line: outliers (a target, a shadow) against the running median.
-        good = np.isfinite(edges) & (scores > 0)
+        good = np.isfinite(e) & (sc > 0)
         if good.sum() >= 3:
             from scipy.ndimage import median_filter
 
-            filled = np.interp(stations, stations[good], edges[good])
+            filled = np.interp(stations, stations[good], e[good])
             med = median_filter(filled, size=min(5, len(filled)), mode="nearest")
-            good &= np.abs(edges - med) <= 0.02
-        if good.sum() >= 1:
-            inner = np.interp(stations, stations[good], edges[good])
-        else:
-            inner = np.full(len(stations), sign * half)
-        outer = inner + sign * head
-        bands.append(RailBand(stations, inner, outer, top))
-        report[side] = {"running_edge_m": np.round(inner, 4).tolist(), "measured": int(good.sum()), "score": np.round(scores, 2).tolist()}
+            good &= np.abs(e - med) <= 0.02
+        inner = np.interp(stations, stations[good], e[good]) if good.any() else np.full(len(stations), sign * half)
+        bands.append(RailBand(stations, inner, inner + sign * head, top))
+        report[side] = {"running_edge_m": np.round(inner, 4).tolist(), "measured": int(good.sum()), "score": np.round(sc, 2).tolist()}
     return tuple(bands), report
 
 
@@ -448,10 +446,12 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     inside = 0
     fp_sum = 0.0
     t0 = time.time()
-    clock = {"fields_s": 0.0, "render_s": 0.0, "write_s": 0.0}
+    clock = {"fields_s": 0.0, "render_s": 0.0, "write_wait_s": 0.0}
     with atomic_dir(out_dir) as tmp:
         progress.start(float(len(tiles)), "tiles")
-        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
+        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w, \
+                ThreadPoolExecutor(max_workers=1) as writer:
+            pending: Future[None] | None = None
             for col, row, w, h in tiles:
                 ta = time.time()
                 X, Y, S, D, N = _tile_fields(surface, grid, model.origin, col, row, w, h)
@@ -475,15 +475,21 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 rgba[:3] = np.moveaxis(np.clip(np.rint(res.bgr[..., ::-1]), 0, 255).astype(np.uint8), 2, 0)
                 rgba[:3, ~alpha] = 0
                 rgba[3] = alpha.astype(np.uint8) * 255
-                ortho_w.write(col, row, rgba)
-                dsm_w.write(col, row, np.where(corridor, Z + np.float32(model.origin[2]), np.float32(DSM_NODATA)))
+                dsm = np.where(corridor, Z + np.float32(model.origin[2]), np.float32(DSM_NODATA))
+                # Compression and overviews of this tile overlap with rendering the next (GDAL and
+                # OpenCV release the GIL); one tile in flight at most.
+                if pending is not None:
+                    pending.result()
+                pending = writer.submit(_write_pair, ortho_w, dsm_w, col, row, rgba, dsm)
                 clock["fields_s"] += tb - ta
                 clock["render_s"] += tc - tb
-                clock["write_s"] += time.time() - tc
+                clock["write_wait_s"] += time.time() - tc
                 covered += int(alpha.sum())
                 inside += int(corridor.sum())
                 fp_sum += float(np.nansum(np.where(alpha, res.footprint, 0.0)))
                 progress.advance(1)
+            if pending is not None:
+                pending.result()
             tf = time.time()
         clock["finish_cogs_s"] = time.time() - tf
         _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
@@ -518,6 +524,11 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     if coverage < 0.5:
         warnings.append(f"only {coverage:.0%} of the corridor was seen by a key frame; check ortho.half_width_m and ortho.max_range_m")
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+
+
+def _write_pair(ortho_w: Any, dsm_w: Any, col: int, row: int, rgba: NDArray[np.uint8], dsm: NDArray[np.float32]) -> None:
+    ortho_w.write(col, row, rgba)
+    dsm_w.write(col, row, dsm)
 
 
 def _quicklook(ortho: Path, out: Path, size: int) -> None:

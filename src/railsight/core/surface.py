@@ -211,7 +211,7 @@ def grid_ground(
     it (rails, masts, catenary) are dropped and the median of the rest is
     taken; empty cells are filled by normalised Gaussian convolution with
     growing widths (so a gap takes its neighbours' heights), and the result
-    is smoothed by one cell.
+    is smoothed by half a cell.
 
     Parameters
     ----------
@@ -287,7 +287,7 @@ def grid_ground(
         missing &= ~fill
     if missing.any():
         out[missing] = float(np.median(value[have]))
-    out = gaussian_filter(out, 1.0, mode="nearest")
+    out = gaussian_filter(out, 0.5, mode="nearest")
     return GroundGrid(float(s0), float(cell), float(d0), float(cell), out.astype(np.float32), support.reshape(ns, nd))
 
 

@@ -254,9 +254,16 @@ def render_tile(
         order = np.argsort(stack, axis=0)
         best = np.take_along_axis(stack, order[:1], axis=0)[0]
         second = np.take_along_axis(stack, order[1:2], axis=0)[0] if len(candidates) > 1 else best
-        # The best two views of each coarse cell (a rail may hide the best one in some cells),
-        # and every view within the blend band, with a margin; grown by one coarse cell.
-        limit = np.maximum(best * np.float32(1.0 + blend_band), second) * np.float32(1.1)
+        # Every view within the blend band of the best, with a margin; near a rail also the second
+        # best (the rail may hide the best one in some cells); grown by one coarse cell below.
+        limit = best * np.float32(1.0 + blend_band)
+        if rails and d is not None:
+            dc = d[::coarse, ::coarse]
+            near = np.zeros(dc.shape, bool)
+            for r in rails:
+                near |= (dc >= r.low[::coarse, ::coarse] - 0.6) & (dc <= r.high[::coarse, ::coarse] + 0.6)
+            limit = np.where(near, np.maximum(limit, second), limit)
+        limit = limit * np.float32(1.1)
         kernel = np.ones((3, 3), np.uint8)
         for k, i in enumerate(candidates):
             m = (np.isfinite(stack[k]) & (stack[k] <= limit)).astype(np.uint8)
@@ -270,6 +277,12 @@ def render_tile(
                 cells.append(idx)
     # 2. Per view, on its cells: footprint, masked and occlusion-tested.
     xf, yf, zf = x.ravel(), y.ravel(), z.ravel()
+    occluding = bool(rails) and d is not None and normal is not None
+    if occluding:
+        # Flattened once (ravel copies a strided array; per view it would copy again).
+        df = np.ascontiguousarray(d).ravel()
+        nf = np.ascontiguousarray(normal).reshape(2, -1)
+        rf = [(np.ascontiguousarray(r.low).ravel(), np.ascontiguousarray(r.high).ravel(), np.ascontiguousarray(r.top).ravel()) for r in rails]
     best_fp = np.full(h * w, np.inf, np.float32)
     per_view = []
     for i, idx in zip(used, cells, strict=True):
@@ -277,10 +290,9 @@ def render_tile(
         fp, u, v = footprints(views[i], xk, yk, zk, max_range)
         fw = _remap(feather(i), u, v, cv2.BORDER_CONSTANT)
         bad = fw <= 0
-        if rails and d is not None and normal is not None:
-            occ = [RailOccluder(r.low.ravel()[idx], r.high.ravel()[idx], r.top.ravel()[idx]) for r in rails]
-            nk = normal.reshape(2, -1)[:, idx]
-            bad |= hidden_by_rails(views[i], xk, yk, zk, d.ravel()[idx], nk, occ)
+        if occluding:
+            occ = [RailOccluder(lo[idx], hi[idx], tp[idx]) for lo, hi, tp in rf]
+            bad |= hidden_by_rails(views[i], xk, yk, zk, df[idx], nf[:, idx], occ)
         fp[bad] = np.inf
         keep = np.isfinite(fp)
         # Effective footprint: a view counts as coarser towards its mask edge, so that near the

@@ -255,7 +255,7 @@ class CogWriter:
             if exc_type is None:
                 spec = self.spec
                 with atomic_path(self.path) as tmp:
-                    opts = {"COMPRESS": "DEFLATE", "PREDICTOR": "YES", "BLOCKSIZE": str(spec.block), "BIGTIFF": "IF_SAFER",
+                    opts = {"COMPRESS": "DEFLATE", "LEVEL": "1", "PREDICTOR": "YES", "BLOCKSIZE": str(spec.block), "BIGTIFF": "IF_SAFER",
                             "SPARSE_OK": "TRUE", "NUM_THREADS": "ALL_CPUS", "OVERVIEWS": "FORCE_USE_EXISTING" if self.factors else "NONE"}
                     rasterio.shutil.copy(self._vrt() if self.factors else self._files[0], tmp, driver="COG", **opts)
         finally:

@@ -50,7 +50,9 @@ import functools
 import json
 import logging
 import math
+import os
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -338,48 +340,80 @@ def _grid(surface: TrackSurface, s_range: tuple[float, float], origin: NDArray, 
 
 
 def _finest_gsd(surface: TrackSurface, s_range: tuple[float, float], views: list[View], cfg: OrthoSettings) -> float:
-    """Half the median best pixel footprint over the corridor (finer GSDs add no detail)."""
-    ss = np.arange(s_range[0], s_range[1], 1.0)
+    """Half the median best pixel footprint over the corridor (finer GSDs add no detail).
+
+    Sampled across the corridor at (at most) 100 stations along it, each against the key frames near it.
+    """
+    ss = np.linspace(s_range[0], s_range[1], int(min(100, max(2, (s_range[1] - s_range[0]) // 1.0))))
     dd = np.linspace(-cfg.half_width_m, cfg.half_width_m, 9)
-    S, D = np.meshgrid(ss, dd, indexing="ij")
-    x, y = surface.axis.to_world(S, D)
-    z = surface.heights(S, D)
-    best = np.full(S.shape, np.inf, np.float32)
-    for v in views:
-        fp, _, _ = footprints(v, x.astype(np.float32), y.astype(np.float32), z, cfg.max_range_m)
-        best = np.minimum(best, fp)
-    seen = np.isfinite(best)
-    return float(0.5 * np.median(best[seen])) if seen.any() else math.nan
+    best = []
+    for st in ss:
+        S, D = np.full(len(dd), st), dd
+        x, y = surface.axis.to_world(S, D)
+        z = surface.heights(S, D)
+        b = np.full(len(dd), np.inf, np.float32)
+        for i in _candidates(views, np.array([float(np.mean(x)), float(np.mean(y))]), cfg.max_range_m + cfg.half_width_m):
+            fp, _, _ = footprints(views[i], x.astype(np.float32), y.astype(np.float32), z, cfg.max_range_m)
+            b = np.minimum(b, fp)
+        best.append(b)
+    allb = np.concatenate(best)
+    seen = np.isfinite(allb)
+    return float(0.5 * np.median(allb[seen])) if seen.any() else math.nan
+
+
+@dataclass
+class _TileFields:
+    """Per-cell fields of a tile: model coordinates, track coordinates, axis normal, surface, rails."""
+
+    x: NDArray[np.float32]
+    y: NDArray[np.float32]
+    s: NDArray[np.float64]
+    d: NDArray[np.float32]
+    normal: NDArray[np.float32]
+    z: NDArray[np.float32]
+    rails: list[RailOccluder]
 
 
 def _tile_fields(
     surface: TrackSurface, grid: _Grid, origin: NDArray, col: int, row: int, w: int, h: int, coarse: int = 16
-) -> tuple[NDArray, ...]:
-    """Local x, y, track s, d and axis normal of a tile's cell centres (s, d, normal interpolated from a coarse grid)."""
+) -> _TileFields:
+    """A tile's per-cell fields.
+
+    The smooth ones (track coordinates, normal, ground height, the rail bands' edges and tops, all
+    smooth functions of position) are computed on every ``coarse``-th cell and interpolated
+    bilinearly; only the surface's steps at the rail heads are decided per cell.
+    """
     g = grid.gsd
-    cx = (grid.x0 - origin[0]) + (col + np.arange(w) + 0.5) * g
-    cy = (grid.y0 - origin[1]) - (row + np.arange(h) + 0.5) * g
+    cx = ((grid.x0 - origin[0]) + (col + np.arange(w) + 0.5) * g).astype(np.float32)
+    cy = ((grid.y0 - origin[1]) - (row + np.arange(h) + 0.5) * g).astype(np.float32)
     X, Y = np.meshgrid(cx, cy)
     ci = np.unique(np.concatenate([np.arange(0, h, coarse), [h - 1]]))
     cj = np.unique(np.concatenate([np.arange(0, w, coarse), [w - 1]]))
-    Sc, Dc = surface.axis.to_track(X[np.ix_(ci, cj)], Y[np.ix_(ci, cj)])
+    Sc, Dc = surface.axis.to_track(cx[cj][None, :].repeat(len(ci), 0).astype(np.float64), cy[ci][:, None].repeat(len(cj), 1).astype(np.float64))
     _, _, Nc = surface.axis.frame_at(Sc.ravel())
-    # Fractional coarse-grid coordinates of every cell; bilinear interpolation (the fields are smooth).
+    s_ref = float(Sc.mean())
+    channels = [Sc - s_ref, Dc, Nc[:, 0].reshape(Sc.shape), Nc[:, 1].reshape(Sc.shape), surface.ground.height(Sc, Dc)]
+    for band in surface.rails:
+        channels.extend(band.at(Sc))
+    # Fractional coarse-grid coordinates of every cell.
     fi = np.interp(np.arange(h), ci, np.arange(len(ci))).astype(np.float32)
     fj = np.interp(np.arange(w), cj, np.arange(len(cj))).astype(np.float32)
     FJ, FI = np.meshgrid(fj, fi)
-    s_ref = float(Sc.mean())
-
-    def up(a: NDArray) -> NDArray[np.float32]:
-        src = np.ascontiguousarray(np.asarray(a, np.float32))
-        return cv2.remap(src, FJ, FI, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-
-    # Chainage relative to the tile's mean keeps float32 interpolation exact to micrometres.
-    S = up(Sc - s_ref).astype(np.float64) + s_ref
-    D = up(Dc)
-    n0 = up(Nc[:, 0].reshape(Sc.shape))
-    n1 = up(Nc[:, 1].reshape(Sc.shape))
-    return X.astype(np.float32), Y.astype(np.float32), S, D, np.stack([n0, n1])
+    ups = []
+    for k in range(0, len(channels), 4):
+        # Chainage relative to the tile's mean keeps float32 interpolation exact to micrometres.
+        src = np.ascontiguousarray(np.stack(channels[k : k + 4], axis=-1).astype(np.float32))
+        up = cv2.remap(src, FJ, FI, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ups.extend([up] if up.ndim == 2 else [up[..., i] for i in range(up.shape[-1])])
+    S = ups[0].astype(np.float64) + s_ref
+    D = ups[1]
+    Z = ups[4]
+    rails = []
+    for r in range(len(surface.rails)):
+        low, high, top = ups[5 + 3 * r : 8 + 3 * r]
+        Z = np.where((D >= low) & (D <= high), top, Z)
+        rails.append(RailOccluder(low, high, top))
+    return _TileFields(X, Y, S, D, np.stack([ups[2], ups[3]]), Z.astype(np.float32), rails)
 
 
 def _tiles(grid: _Grid, poly: Any, surface: TrackSurface, origin: NDArray, tile: int) -> list[tuple[int, int, int, int]]:
@@ -446,50 +480,61 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     inside = 0
     fp_sum = 0.0
     t0 = time.time()
-    clock = {"fields_s": 0.0, "render_s": 0.0, "write_wait_s": 0.0}
+    clock = {"fields_s": 0.0, "render_s": 0.0, "write_s": 0.0}
+
+    def render_one(tile: tuple[int, int, int, int]) -> tuple[Any, ...] | None:
+        col, row, w, h = tile
+        ta = time.time()
+        f = _tile_fields(surface, grid, model.origin, col, row, w, h)
+        corridor = (np.abs(f.d) <= cfg.half_width_m) & (f.s >= s_range[0]) & (f.s <= s_range[1])
+        if not corridor.any():
+            return None
+        centre = np.array([float(f.x[h // 2, w // 2]), float(f.y[h // 2, w // 2])])
+        cand = _candidates(model.views, centre, radius)
+        tb = time.time()
+        res = render_tile(f.x, f.y, f.z, model.views, cand, images.image, images.feather, cfg.max_range_m,
+                          cfg.blend_band, f.d, f.normal, f.rails, valid=corridor)
+        tc = time.time()
+        alpha = res.alpha & corridor
+        rgba = np.zeros((4, h, w), np.uint8)
+        rgba[:3] = np.moveaxis(np.clip(np.rint(res.bgr[..., ::-1]), 0, 255).astype(np.uint8), 2, 0)
+        rgba[:3, ~alpha] = 0
+        rgba[3] = alpha.astype(np.uint8) * 255
+        dsm = np.where(corridor, f.z + np.float32(model.origin[2]), np.float32(DSM_NODATA))
+        fp = float(np.nansum(np.where(alpha, res.footprint, 0.0)))
+        return col, row, rgba, dsm, int(alpha.sum()), int(corridor.sum()), fp, tb - ta, tc - tb
+
+    workers = cfg.workers or (os.cpu_count() or 1)
     with atomic_dir(out_dir) as tmp:
         progress.start(float(len(tiles)), "tiles")
         with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w, \
-                ThreadPoolExecutor(max_workers=1) as writer:
-            pending: Future[None] | None = None
-            for col, row, w, h in tiles:
-                ta = time.time()
-                X, Y, S, D, N = _tile_fields(surface, grid, model.origin, col, row, w, h)
-                corridor = (np.abs(D) <= cfg.half_width_m) & (S >= s_range[0]) & (S <= s_range[1])
-                if not corridor.any():
-                    progress.advance(1)
-                    continue
-                Z = surface.heights(S, D)
-                occ = []
-                for band in surface.rails:
-                    a, b, top = band.at(S)
-                    occ.append(RailOccluder(a.astype(np.float32), b.astype(np.float32), top.astype(np.float32)))
-                centre = np.array([float(X[h // 2, w // 2]), float(Y[h // 2, w // 2])])
-                cand = _candidates(model.views, centre, radius)
-                tb = time.time()
-                res = render_tile(X, Y, Z, model.views, cand, images.image, images.feather, cfg.max_range_m,
-                                  cfg.blend_band, D, N, occ, valid=corridor)
-                tc = time.time()
-                alpha = res.alpha & corridor
-                rgba = np.zeros((4, h, w), np.uint8)
-                rgba[:3] = np.moveaxis(np.clip(np.rint(res.bgr[..., ::-1]), 0, 255).astype(np.uint8), 2, 0)
-                rgba[:3, ~alpha] = 0
-                rgba[3] = alpha.astype(np.uint8) * 255
-                dsm = np.where(corridor, Z + np.float32(model.origin[2]), np.float32(DSM_NODATA))
-                # Compression and overviews of this tile overlap with rendering the next (GDAL and
-                # OpenCV release the GIL); one tile in flight at most.
-                if pending is not None:
-                    pending.result()
-                pending = writer.submit(_write_pair, ortho_w, dsm_w, col, row, rgba, dsm)
-                clock["fields_s"] += tb - ta
-                clock["render_s"] += tc - tb
-                clock["write_wait_s"] += time.time() - tc
-                covered += int(alpha.sum())
-                inside += int(corridor.sum())
-                fp_sum += float(np.nansum(np.where(alpha, res.footprint, 0.0)))
+                ThreadPoolExecutor(max_workers=workers) as pool:
+            # Tiles render in worker threads (NumPy, OpenCV and GDAL release the GIL), in the order of
+            # travel, at most workers + 1 ahead of the writing, which stays in this thread.
+            queue: deque[Future[tuple[Any, ...] | None]] = deque()
+            todo = iter(tiles)
+            for tile in todo:
+                queue.append(pool.submit(render_one, tile))
+                if len(queue) > workers:
+                    break
+            while queue:
+                done = queue.popleft().result()
+                nxt = next(todo, None)
+                if nxt is not None:
+                    queue.append(pool.submit(render_one, nxt))
                 progress.advance(1)
-            if pending is not None:
-                pending.result()
+                if done is None:
+                    continue
+                col, row, rgba, dsm, n_alpha, n_in, fp, t_fields, t_render = done
+                tw = time.time()
+                ortho_w.write(col, row, rgba)
+                dsm_w.write(col, row, dsm)
+                clock["write_s"] += time.time() - tw
+                clock["fields_s"] += t_fields
+                clock["render_s"] += t_render
+                covered += n_alpha
+                inside += n_in
+                fp_sum += fp
             tf = time.time()
         clock["finish_cogs_s"] = time.time() - tf
         _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
@@ -524,11 +569,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     if coverage < 0.5:
         warnings.append(f"only {coverage:.0%} of the corridor was seen by a key frame; check ortho.half_width_m and ortho.max_range_m")
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
-
-
-def _write_pair(ortho_w: Any, dsm_w: Any, col: int, row: int, rgba: NDArray[np.uint8], dsm: NDArray[np.float32]) -> None:
-    ortho_w.write(col, row, rgba)
-    dsm_w.write(col, row, dsm)
 
 
 def _quicklook(ortho: Path, out: Path, size: int) -> None:

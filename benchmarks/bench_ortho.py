@@ -10,7 +10,8 @@ For each length a ``test-small``-like campaign (half-resolution video,
 (:mod:`railsight.sim.truth_model`; ``--real`` runs the reconstruct stage
 instead, about 2 s per key frame).  Each ortho run is a fresh subprocess so
 that its peak resident memory (``getrusage`` max RSS) is its own.  Printed:
-metres of corridor per second (target >= 20 m/s), the stage's own timing
+metres of corridor per second (target >= 20 m/s) of wall time and of CPU time
+(on a shared machine the CPU figure is the steadier one), the stage's own timing
 split, and the peak memory of each length with the ratio long/short (the
 memory should not grow with the corridor: ratio near 1).
 """
@@ -34,12 +35,15 @@ def _child(project_dir: str, gsd: float) -> None:
 
     project = open_project(project_dir)
     settings = ortho.with_gsd(project.settings(), gsd)
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     t = time.perf_counter()
     result = ortho.run(project, settings, NullProgress())
     seconds = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
     report = json.loads((project.stage_dir("ortho") / "ortho.json").read_text())
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({"seconds": seconds, "length_m": result.summary["corridor_length_m"], "rss_mb": rss_mb,
+    print(json.dumps({"seconds": seconds, "cpu_s": cpu, "length_m": result.summary["corridor_length_m"], "rss_mb": rss_mb,
                       "timings": report["timings"], "tiles": report["tiles"], "coverage": report["coverage"],
                       "px": report["width_px"] * report["height_px"]}))
 
@@ -97,12 +101,14 @@ def main() -> None:
             runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         results[length] = runs
         med = statistics.median(r["seconds"] for r in runs)
+        cpu = statistics.median(r["cpu_s"] for r in runs)
         rss = statistics.median(r["rss_mb"] for r in runs)
         corridor = runs[0]["length_m"]
         print(f"{length:5.0f} m campaign: corridor {corridor:.1f} m, {runs[0]['tiles']} tiles, grid {runs[0]['px'] / 1e6:.1f} Mpx, "
               f"coverage {runs[0]['coverage']:.3f}")
         print(f"      median {med:.2f} s over {len(runs)} run(s) -> {corridor / med:.2f} m/s at {args.gsd:g} m GSD "
-              f"(target >= 20 m/s: ratio {corridor / med / 20:.2f}); peak RSS {rss:.0f} MB")
+              f"(target >= 20 m/s: ratio {corridor / med / 20:.2f}); CPU {cpu:.2f} s = {corridor / cpu:.2f} m per CPU-second; "
+              f"peak RSS {rss:.0f} MB")
         print(f"      timings (last run): {runs[-1]['timings']}")
     a, b = args.lengths
     ra = statistics.median(r["rss_mb"] for r in results[a])

@@ -181,6 +181,8 @@ def test_outputs_are_cogs_a_gis_opens(ortho_done: tuple[Project, object], small_
     assert 0 < (alpha > 0).mean() < 1  # nodata outside the corridor
     look = cv2.imread(str(folder / "quicklook.png"), cv2.IMREAD_UNCHANGED)
     assert look is not None and max(look.shape[:2]) <= project.settings().ortho.quicklook_px + 1
+    # Unchanged inputs and settings: the pipeline skips it.
+    assert run_stage(ortho.STAGE, project, ortho.with_gsd(project.settings(), GSD)).outcome == "skipped"
     summary = json.loads((folder / "ortho.json").read_text())
     # No holes inside the corridor where the frames saw the ground: the only cells left empty are the
     # narrow strips the rail heads hide from every camera, and the far corners no frame reached.
@@ -245,13 +247,13 @@ def test_gsd_finer_than_the_frames_warns(truth_project: tuple[Project, object], 
     project, settings = truth_project
     project = _copy(project, tmp_path)
     fine = settings.model_copy(  # type: ignore[attr-defined]
-        update={"ortho": settings.ortho.model_copy(update={"gsd_m": 0.004, "half_width_m": 0.3, "rails": False})}  # type: ignore[attr-defined]
+        update={"ortho": settings.ortho.model_copy(update={"gsd_m": 0.005, "half_width_m": 0.2, "rails": False})}  # type: ignore[attr-defined]
     )
     result = ortho.run(project, fine, NullProgress())
     warn = [w for w in result.warnings if "finer than the key frames support" in w]
     assert warn, result.warnings
     finest = result.summary["finest_sensible_gsd_m"]
-    assert 0.004 < finest < 0.05 and f"{math.ceil(finest * 1000) / 1000:g} m" in warn[0]
+    assert 0.005 < finest < 0.05 and f"{math.ceil(finest * 1000) / 1000:g} m" in warn[0]
 
 
 def _railsight(*args: str) -> subprocess.CompletedProcess[str]:

@@ -247,13 +247,13 @@ def test_gsd_finer_than_the_frames_warns(truth_project: tuple[Project, object], 
     project, settings = truth_project
     project = _copy(project, tmp_path)
     fine = settings.model_copy(  # type: ignore[attr-defined]
-        update={"ortho": settings.ortho.model_copy(update={"gsd_m": 0.005, "half_width_m": 0.2, "rails": False})}  # type: ignore[attr-defined]
+        update={"ortho": settings.ortho.model_copy(update={"gsd_m": 0.004, "half_width_m": 0.2, "rails": False})}  # type: ignore[attr-defined]
     )
     result = ortho.run(project, fine, NullProgress())
     warn = [w for w in result.warnings if "finer than the key frames support" in w]
     assert warn, result.warnings
     finest = result.summary["finest_sensible_gsd_m"]
-    assert 0.005 < finest < 0.05 and f"{math.ceil(finest * 1000) / 1000:g} m" in warn[0]
+    assert 0.004 < finest < 0.05 and f"{math.ceil(finest * 1000) / 1000:g} m" in warn[0]
 
 
 def _railsight(*args: str) -> subprocess.CompletedProcess[str]:

@@ -230,7 +230,7 @@ class OrthoSettings(_Section):
     )
     rail_search_m: float = Field(0.15, gt=0, description="search the rails this far either side of their nominal place (m)")
     rail_window_m: float = Field(2.0, gt=0, description="the rails are fitted in pieces of this length along the track (m)")
-    max_cached_images: int = Field(12, ge=2, description="decoded key frames held in memory at most")
+    max_cached_images: int = Field(24, ge=2, description="decoded key frames held in memory at most (a tile needs about ten)")
     workers: int = Field(0, ge=0, description="threads rendering tiles (0: one per CPU core)")
     quicklook_px: int = Field(1600, ge=100, description="longest side of quicklook.png (px)")
 

@@ -283,6 +283,11 @@ def render_tile(
         df = np.ascontiguousarray(d).ravel()
         nf = np.ascontiguousarray(normal).reshape(2, -1)
         rf = [(np.ascontiguousarray(r.low).ravel(), np.ascontiguousarray(r.high).ravel(), np.ascontiguousarray(r.top).ravel()) for r in rails]
+        # Only cells below a head's top and within a metre of it can be hidden by it (a sight line
+        # rises at least ~1:3 from the ground to a camera a few metres above): test those alone.
+        near_rail = np.zeros(h * w, bool)
+        for lo, hi, tp in rf:
+            near_rail |= (df >= lo - 1.0) & (df <= hi + 1.0) & (zf < tp - np.float32(0.01))
     best_fp = np.full(h * w, np.inf, np.float32)
     per_view = []
     for i, idx in zip(used, cells, strict=True):
@@ -291,8 +296,11 @@ def render_tile(
         fw = _remap(feather(i), u, v, cv2.BORDER_CONSTANT)
         bad = fw <= 0
         if occluding:
-            occ = [RailOccluder(lo[idx], hi[idx], tp[idx]) for lo, hi, tp in rf]
-            bad |= hidden_by_rails(views[i], xk, yk, zk, df[idx], nf[:, idx], occ)
+            sub = np.flatnonzero(near_rail[idx])
+            if len(sub):
+                ids = idx[sub]
+                occ = [RailOccluder(lo[ids], hi[ids], tp[ids]) for lo, hi, tp in rf]
+                bad[sub] |= hidden_by_rails(views[i], xk[sub], yk[sub], zk[sub], df[ids], nf[:, ids], occ)
         fp[bad] = np.inf
         keep = np.isfinite(fp)
         # Effective footprint: a view counts as coarser towards its mask edge, so that near the

@@ -6,12 +6,15 @@ key-frame images, their masks, ``keyframes.csv`` for the order of travel).
 Writes ``ortho/``:
 
 ``ortho.tif``
-    RGBA ``uint8`` COG in the project CRS at ``ortho.gsd_m``: band 4 is alpha
-    (0 = no data: outside the corridor, or ground no key frame saw), DEFLATE,
-    512 px blocks, internal overviews.
+    RGBA ``uint8`` COG in the project CRS at ``ortho.gsd_m`` (north-up grid,
+    cell edges on multiples of the GSD): band 4 is alpha (0 = no data:
+    outside the corridor, or ground no key frame saw — e.g. the few
+    centimetres just outside each rail head, hidden from every camera),
+    DEFLATE, ``ortho.tile_px`` blocks, internal overviews (alpha-weighted
+    means).
 ``dsm.tif``
     ``float32`` heights (project CRS) of the surface the ortho was projected
-    on, same grid, nodata -9999 outside the corridor.
+    on, on the same grid; nodata -9999 outside the corridor.
 ``quicklook.png``
     The ortho downsampled (from its overviews) to ``ortho.quicklook_px``.
 ``ortho.json``
@@ -32,13 +35,21 @@ How:
    edge pair of a band ``rail_head_width_m`` wide is located to a fraction of
    a sample and smoothed along the line.  This is what keeps a 0.18 m rail
    from moving ≈ 5 cm outward.
-3. Tiles of ``ortho.tile_px`` cells, in the order of travel: every cell's
-   surface point is sampled from the key frame that sees it with the finest
-   pixel footprint (not hidden by a rail, inside the key frame's mask),
-   blended with the near-best ones and feathered at mask edges
-   (:mod:`railsight.core.true_ortho`).  Each tile goes straight to the two
-   GeoTIFFs (:mod:`railsight.io.cog`), so memory does not grow with the
-   corridor's length; decoded key frames are held in a small LRU cache.
+3. Tiles of ``ortho.tile_px`` cells, in the order of travel, rendered in
+   ``ortho.workers`` threads: every cell's surface point is sampled from the
+   key frame that sees it with the finest pixel footprint (not hidden by a
+   rail, inside the key frame's mask), blended with the near-best ones and
+   feathered at mask edges (:mod:`railsight.core.true_ortho`).  Each tile
+   goes straight to the two GeoTIFFs (:mod:`railsight.io.cog`, which also
+   builds the overviews block by block), so memory does not grow with the
+   corridor's length; decoded key frames are held in an LRU cache of
+   ``ortho.max_cached_images``.
+
+Not modelled: objects standing on the ground other than the rail heads
+(masts: their foot shows as in a plain ortho; the ground behind them may
+show the mast smeared), a second track's rails (only the rails either side
+of the camera are fitted), and the breaks of the cross-section (crest,
+field edge) are smoothed over about ``ortho.ground_cell_m``.
 
 A GSD finer than half the median best footprint (the images hold no more
 detail) gives a warning naming the finest sensible one.

@@ -271,3 +271,40 @@ def test_cli_bad_input_is_one_line(small_campaign: Path, tmp_path: Path) -> None
         res = _railsight("ortho", str(project), "--gsd", bad)
         assert res.returncode == 2 and "--gsd" in res.stderr and "Traceback" not in res.stderr
     assert not (project / "ortho").exists()
+
+
+def test_dsm_holds_the_rail_heads_and_the_ground(ortho_done: tuple[Project, object], small_campaign: Path) -> None:
+    """The surface model against the truth surface: rail tops at their height, the ground within the sleepers' relief."""
+    from railsight.sim.campaign import world_spec_for
+    from railsight.sim.presets import CampaignSpec
+    from railsight.sim.truth_model import surface_height
+    from railsight.sim.world import World
+
+    project, _ = ortho_done
+    info = json.loads((small_campaign / "truth" / "world.json").read_text())
+    world = World(world_spec_for(CampaignSpec(**info["spec"])))
+    s = np.arange(16.0, 44.0, 0.37)
+    d = np.arange(-3.5, 3.5, 0.05)
+    S, D = np.meshgrid(s, d, indexing="ij")
+    S, D = S.ravel(), D.ravel()
+    truth = world.alignment.offset_points(S, D, surface_height(world, S, D))
+    with rasterio.open(project.stage_dir("ortho") / "dsm.tif") as src:
+        z = np.array([v[0] for v in src.sample(truth[:, :2].tolist())])
+    ok = z != ortho.DSM_NODATA
+    err = z - truth[:, 2]
+    # Rail heads: the head's middle third, where neither edge's placement matters.
+    head = np.zeros(len(S), bool)
+    for side in ("left", "right"):
+        head |= np.abs(D - world.rail_offset(0, side, S)) <= 0.012
+    assert ok.mean() > 0.95 and head.sum() > 50
+    assert np.median(np.abs(err[ok & head])) < 0.02
+    # Ground away from the heads (and their edges): the 0.25 m grid does not resolve the sleepers
+    # (3 cm proud of the ballast, 0.24 m wide) nor the sharp breaks of the cross-section (ballast
+    # crest, foot of the slope), so within about half the sleeper relief, and 5 cm at the breaks.
+    edge = np.zeros(len(S), bool)
+    for side in ("left", "right"):
+        edge |= np.abs(D - world.rail_offset(0, side, S)) <= 0.06
+    ground = ok & ~edge
+    print(f"DSM: rail tops median |error| {np.median(np.abs(err[ok & head])) * 1000:.1f} mm, "
+          f"ground median {np.median(np.abs(err[ground])) * 1000:.1f} mm, 95 % {np.percentile(np.abs(err[ground]), 95) * 1000:.1f} mm")
+    assert np.median(np.abs(err[ground])) < 0.015 and np.percentile(np.abs(err[ground]), 95) < 0.05

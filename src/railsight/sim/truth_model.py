@@ -41,9 +41,9 @@ COLMAP_PIXEL_OFFSET = 0.5
 def surface_height(world: World, s: NDArray, d: NDArray) -> NDArray[np.float64]:
     """Height above top of rail of the rendered surface seen from above at track coordinates ``(s, d)``.
 
-    The ground profile, raised to the sleeper tops over the sleepers and to
-    the rail tops over the rail heads (gauge defects included); masts and
-    targets are left out.
+    The ground profile, raised to the sleeper tops over the sleepers, to the
+    rail tops over the rail heads (gauge defects included) and to the target
+    plates; masts are left out.
     """
     sp = world.spec
     s = np.asarray(s, dtype=np.float64)
@@ -57,6 +57,13 @@ def surface_height(world: World, s: NDArray, d: NDArray) -> NDArray[np.float64]:
         for side in ("left", "right"):
             centre = world.rail_offset(track, side, s)
             z = np.where(np.abs(d - centre) <= 0.5 * sp.rail_head_width_m, 0.0, z)
+    # Target plates lie flat 5 mm above the highest ground under them (their small yaw jitter ignored).
+    half = 0.5 * world.target_plate_size()
+    for t in world.targets:
+        plate = (np.abs(s - t.s) <= half) & (np.abs(d - t.d) <= half)
+        if plate.any():
+            top = float(np.max(world.ground_z(np.array([t.d - half, t.d, t.d + half])))) + 0.005
+            z = np.where(plate, top, z)
     return z
 
 

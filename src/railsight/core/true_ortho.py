@@ -255,7 +255,7 @@ def render_tile(
         best = np.take_along_axis(stack, order[:1], axis=0)[0]
         second = np.take_along_axis(stack, order[1:2], axis=0)[0] if len(candidates) > 1 else best
         # Every view within the blend band of the best, with a margin; near a rail also the second
-        # best (the rail may hide the best one in some cells); grown by one coarse cell below.
+        # best (the rail may hide the best one in some cells);
         limit = best * np.float32(1.0 + blend_band)
         if rails and d is not None:
             dc = d[::coarse, ::coarse]
@@ -264,13 +264,15 @@ def render_tile(
                 near |= (dc >= r.low[::coarse, ::coarse] - 0.6) & (dc <= r.high[::coarse, ::coarse] + 0.6)
             limit = np.where(near, np.maximum(limit, second), limit)
         limit = limit * np.float32(1.1)
-        kernel = np.ones((3, 3), np.uint8)
         for k, i in enumerate(candidates):
-            m = (np.isfinite(stack[k]) & (stack[k] <= limit)).astype(np.uint8)
+            m = np.isfinite(stack[k]) & (stack[k] <= limit)
             if not m.any():
                 continue
-            m = cv2.dilate(m, kernel)
-            full = np.repeat(np.repeat(m, coarse, axis=0), coarse, axis=1)[:h, :w].astype(bool) & valid
+            # The cells of coarse block (i, j) lie between samples (i, j) .. (i + 1, j + 1): a view
+            # serves the block when it serves any of its four corners.
+            m[:-1] |= m[1:]
+            m[:, :-1] |= m[:, 1:]
+            full = np.repeat(np.repeat(m, coarse, axis=0), coarse, axis=1)[:h, :w] & valid
             idx = np.flatnonzero(full)
             if len(idx):
                 used.append(i)

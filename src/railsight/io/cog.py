@@ -144,12 +144,12 @@ class CogWriter:
         from rasterio.crs import CRS
 
         spec = self.spec
-        predictor = 3 if np.dtype(spec.dtype).kind == "f" else 2
+        # Staging is read once by the COG copy: fast ZSTD, no predictor (the final file has one).
         profile = {
             "driver": "GTiff", "width": -(-spec.width // factor), "height": -(-spec.height // factor),
             "count": spec.count, "dtype": spec.dtype, "crs": CRS.from_user_input(spec.crs),
             "transform": spec.transform @ spec.transform.scale(factor, factor), "nodata": spec.nodata, "tiled": True,
-            "blockxsize": spec.block, "blockysize": spec.block, "compress": "zstd", "zstd_level": 1, "predictor": predictor,
+            "blockxsize": spec.block, "blockysize": spec.block, "compress": "zstd", "zstd_level": 1, "predictor": 1,
             "sparse_ok": True, "bigtiff": "if_safer", "interleave": "pixel",
         }
         if self._alpha and spec.count == 4:

@@ -115,7 +115,7 @@ def test_best_view_is_the_nearest_one_that_sees_the_cell() -> None:
                              [mask_feather(np.ones((H, W), bool), 10)] * 3)
     single = np.array([[footprints(v, np.float32([x]), np.float32([y]), np.float32([0.0]), 15.0)[0][0]
                         for x, y in ((0.0, 6.0), (0.5, 7.0))] for v in views])
-    assert np.allclose(many, single, rtol=1e-5)
+    assert np.allclose(many, single, rtol=1e-5)  # the feather is 1 away from the image edges
 
 
 def test_mask_is_never_sampled() -> None:

@@ -116,7 +116,10 @@ def footprints(
 def coarse_footprints(
     views: Sequence[View], x: NDArray, y: NDArray, z: NDArray, max_range: float, feathers: Sequence[NDArray[np.float32]]
 ) -> NDArray[np.float32]:
-    """``(V, P)`` pixel footprints of points ``(P,)`` in several views at once (inf: unusable, mask included)."""
+    """``(V, P)`` effective pixel footprints (divided by the feather weight) of points ``(P,)`` in several views.
+
+    inf where unusable (behind, outside the image or the mask, beyond the range).
+    """
     R = np.stack([v.R for v in views]).astype(np.float32)  # (V, 3, 3)
     t = np.stack([v.t for v in views]).astype(np.float32)
     C = np.stack([v.center for v in views]).astype(np.float32)
@@ -139,8 +142,9 @@ def coarse_footprints(
         fw = feathers[k]
         ui = np.clip(u[k], 0, fw.shape[1] - 1).astype(np.int32)
         vi = np.clip(v[k], 0, fw.shape[0] - 1).astype(np.int32)
-        ok &= fw[vi, ui] > 0
-        out[k, ok] = fp[k, ok]
+        wk = fw[vi, ui]
+        ok &= wk > 0
+        out[k, ok] = fp[k, ok] / wk[ok]  # the effective footprint, as render_tile weighs views
     return out
 
 
@@ -255,7 +259,7 @@ def render_tile(
         best = np.take_along_axis(stack, order[:1], axis=0)[0]
         second = np.take_along_axis(stack, order[1:2], axis=0)[0] if len(candidates) > 1 else best
         # Every view within the blend band of the best, with a margin; near a rail also the second
-        # best (the rail may hide the best one in some cells);
+        # best (the rail may hide the best one in some cells).
         limit = best * np.float32(1.0 + blend_band)
         if rails and d is not None:
             dc = d[::coarse, ::coarse]

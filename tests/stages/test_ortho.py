@@ -223,6 +223,7 @@ def test_without_rail_heads_the_edges_move_outward(truth_project: tuple[Project,
     result = ortho.run(project, flat, NullProgress())
     off = edge_offsets(project.stage_dir("ortho") / "ortho.tif", small_campaign, search_m=0.09)
     assert result.summary["gsd_m"] == 0.02 and len(off) > 50
+    print(f"sleeper-level surface: running edges {np.median(off) * 1000:+.1f} mm (median, outward)")
     # Outward by about 0.75 m x 0.18 / 2.5 (a little more: the sleeper-level surface lies below the sleeper tops).
     assert 0.03 < float(np.median(off)) < 0.09
 

@@ -20,7 +20,6 @@ are the real keyframes stage's (undistorted with the truth lens).
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import shutil

@@ -48,11 +48,11 @@ RUNNING = ".running"
 DONE = ".done"
 
 
-def tail_stages() -> list[Stage]:
-    """The stages of :data:`TAIL_STAGES` that :data:`railsight.pipeline.STAGE_MODULES` does not register."""
+def tail_stages(exclude: set[str] | None = None) -> list[Stage]:
+    """The stages of :data:`TAIL_STAGES` not in ``exclude`` (default: the registered stages)."""
     import importlib
 
-    names = {s.name for s in registered_stages()}
+    names = {s.name for s in registered_stages()} if exclude is None else exclude
     return [importlib.import_module(f"railsight.stages.{n}").STAGE for n in TAIL_STAGES if n not in names]
 
 
@@ -69,7 +69,8 @@ def run_everything(
     """
     reports = run_pipeline(project, until_stage=until_stage, force=force, progress_for=progress_for)
     settings = project.settings()
-    for stage in tail_stages():
+    done = {r.name for r in reports}
+    for stage in tail_stages(exclude=done):
         progress = progress_for(stage) if progress_for else None
         reports.append(run_stage(stage, project, settings, progress, force=force))
     return reports

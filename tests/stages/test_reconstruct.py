@@ -4,6 +4,8 @@
 with an ArUco target every 6 m, so that its check point has control points
 on both sides: the figures of the issue (>= 95 % registered, camera centres
 within 0.10 m RMS, check point RMSE <= 0.05 m at 10 km/h) are measured on it.
+The RMSE is over the check points the train drove past; one ahead of the last
+key frame (seen only from afar) is reported apart, as the stage does.
 """
 
 from __future__ import annotations
@@ -73,8 +75,11 @@ def test_accuracy_against_truth(reconstructed: tuple[Project, Path]) -> None:
     with (out / "checkpoints.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert tuple(rows[0].keys()) == CHECKPOINT_COLUMNS
-    assert len(rows) == summary["checkpoints"] >= 1
-    errors = np.array([[float(r[k]) for k in ("dE", "dN", "dh")] for r in rows])
+    inside = [r for r in rows if r["inside"] == "yes"]
+    # Target 2 (27 m) lies between GCPs 0, 1 (15, 21 m) and 3, 4 (33, 39 m), alongside the 36 m drive.
+    assert "2" in {r["id"] for r in inside}
+    assert len(inside) == summary["checkpoints"] and len(rows) - len(inside) == summary["checkpoints_beyond_track"]
+    errors = np.array([[float(r[k]) for k in ("dE", "dN", "dh")] for r in inside])
     rmse = float(np.sqrt(np.mean(np.sum(errors * errors, axis=1))))
     assert rmse == pytest.approx(summary["checkpoint_rmse_m"], abs=1e-3)
     assert rmse <= 0.05, f"check point RMSE {rmse:.3f} m"

@@ -206,3 +206,11 @@ def test_rejects_undetermined_datum() -> None:
         adjust_bundle(K_BA, rots, t, pts, oc, op, uv)
     with pytest.raises(ValueError, match="length"):
         adjust_bundle(K_BA, rots, t, pts, oc, op[:-1], uv, gnss_centres=centres)
+
+
+def test_within_track_span_tells_points_beside_the_track_from_those_beyond_its_ends() -> None:
+    from railsight.core.georef import within_track_span
+
+    track = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 5.0]])
+    pts = np.array([[5.0, 3.0], [15.0, -1.0], [-1.0, 2.0], [22.0, 7.0], [0.0, 4.0], [20.0, 5.0]])
+    assert within_track_span(pts, track).tolist() == [True, True, False, False, True, True]

@@ -352,3 +352,43 @@ def triangulate_point(
         return None
     err = np.array([np.linalg.norm(project_points(x, ks[i], rs[i], ts[i])[0] - uv[i]) for i in range(m)])
     return Triangulation(x, err, err <= max_error_px)
+
+
+# --------------------------------------------------------------------------- track span
+
+
+def within_track_span(points: ArrayLike, track: ArrayLike) -> NDArray[np.bool_]:
+    """Whether each point lies alongside the track polyline, not before its start or beyond its end.
+
+    A point's foot on the polyline (nearest point, in plan) must fall inside
+    it: a target ahead of the last key frame is only ever seen from a distance,
+    along the viewing direction, so the model does not cover it the way it
+    covers the ground it drove over.
+
+    Parameters
+    ----------
+    points
+        ``(N, 2+)`` positions (only e, n are used).
+    track
+        ``(M, 2+)`` polyline vertices in driving order, M >= 2.
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(len(np.asarray(points)), -1)[:, :2]
+    t = np.asarray(track, dtype=np.float64).reshape(len(np.asarray(track)), -1)[:, :2]
+    if len(t) < 2:
+        raise ValueError("the track needs at least 2 vertices")
+    a, b = t[:-1], t[1:]
+    ab = b - a
+    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+    # Parameter of each point's projection on each segment (unclamped), and the clamped distance.
+    u = np.einsum("nsk,sk->ns", p[:, None, :] - a[None], ab) / len2[None]
+    foot = a[None] + np.clip(u, 0.0, 1.0)[..., None] * ab[None]
+    d = np.linalg.norm(p[:, None, :] - foot, axis=2)
+    nearest = np.argmin(d, axis=1)
+    un = u[np.arange(len(p)), nearest]
+    before = (nearest == 0) & (un < 0.0)
+    beyond = (nearest == len(ab) - 1) & (un > 1.0)
+    return ~(before | beyond)

@@ -97,6 +97,8 @@ def _read_checkpoints(path: Path) -> tuple[list[str], NDArray[np.float64]]:
                 raise FormatError(f"{path}: missing column(s) {', '.join(missing)}", hint="rerun 'railsight reconstruct'")
             ids, rows = [], []
             for row in reader:
+                if (row.get("inside") or "yes").strip().lower() == "no":
+                    continue  # ahead of the last key frame: not part of the mapped corridor (see reconstruct)
                 try:
                     rows.append([float(row["dE"]), float(row["dN"]), float(row["dh"])])
                 except (TypeError, ValueError):

@@ -19,7 +19,10 @@ Writes ``reconstruction/``:
     ``registered``, ``total``, ``reprojection_px``, ``gcp_rmse_m``,
     ``checkpoint_rmse_m``, ``seconds`` (DESIGN.md) and more.
 ``checkpoints.csv``
-    ``id, dE, dN, dh`` (model minus survey) per check point seen twice or more.
+    ``id, dE, dN, dh`` (model minus survey) per check point seen twice or more,
+    and ``inside``: ``yes`` when the train drove past it (``checkpoint_rmse_m``
+    is over these), ``no`` for one ahead of the last key frame, seen only from
+    a distance (reported apart as ``checkpoint_rmse_beyond_track_m``).
 ``unregistered.txt``
     Key frames no model registered.
 
@@ -66,7 +69,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from railsight.config import ReconstructSettings, Settings
-from railsight.core.georef import Similarity, fit_similarity_robust, triangulate_point
+from railsight.core.georef import Similarity, fit_similarity_robust, triangulate_point, within_track_span
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.colmap_model import read_keyframes_csv, write_ply
@@ -78,7 +81,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["CHECKPOINT_COLUMNS", "STAGE", "ReconstructInputs", "read_inputs", "run"]
 
-CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh")
+CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh", "inside")
 
 # COLMAP pixel coordinates = OpenCV pixel coordinates + 0.5 (COLMAP's first pixel
 # centre is at (0.5, 0.5)).  Measured on the 10 km/h campaign: with the shift the
@@ -760,13 +763,20 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                     res.append(d)
                     gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px)}
             gcp_rmse = _rms(np.asarray(res)) if res else math.nan
+            track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
             for gid in sorted(g for g in control_local if kind.get(g) == "check"):
                 xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
                 if xyz is not None:
                     d = xyz - control_local[gid]
-                    check_rows.append((gid, float(d[0]), float(d[1]), float(d[2])))
+                    inside = bool(within_track_span(control_local[gid][None], track)[0])
+                    check_rows.append((gid, float(d[0]), float(d[1]), float(d[2]), inside))
             gcp_report["seconds"] = round(time.time() - t0, 3)
-        check_rmse = _rms(np.asarray([r[1:] for r in check_rows])) if check_rows else math.nan
+        # The accuracy of the mapped corridor: check points the train drove past.
+        # Those ahead of the last key frame (seen only from afar) are listed apart.
+        inside_rows = [r[1:4] for r in check_rows if r[4]]
+        outside_rows = [r[1:4] for r in check_rows if not r[4]]
+        check_rmse = _rms(np.asarray(inside_rows)) if inside_rows else math.nan
+        check_rmse_outside = _rms(np.asarray(outside_rows)) if outside_rows else math.nan
 
         # Outputs.
         sparse = tmp / "sparse"
@@ -803,7 +813,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "georeferenced_by": _georeferenced_by(gcp_report),
         }
         (tmp / "georef.json").write_text(json.dumps(georef, indent=2, default=float) + "\n", encoding="utf-8")
-        rows = ([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}"] for gid, de, dn, dh in check_rows)
+        rows = ([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}", "yes" if inside else "no"] for gid, de, dn, dh, inside in check_rows)
         (tmp / "checkpoints.csv").write_text(csv_text(CHECKPOINT_COLUMNS, rows), encoding="utf-8")
         (tmp / "unregistered.txt").write_text("".join(f"{n}\n" for n in unregistered), encoding="utf-8")
         seconds = time.time() - started
@@ -817,7 +827,9 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "gcp_rmse_m": _num(gcp_rmse),
             "gcps_used": len(gcp_report["residuals"]),
             "checkpoint_rmse_m": _num(check_rmse),
-            "checkpoints": len(check_rows),
+            "checkpoints": len(inside_rows),
+            "checkpoint_rmse_beyond_track_m": _num(check_rmse_outside),
+            "checkpoints_beyond_track": len(outside_rows),
             "gnss_rmse_m": _num(_rms(np.asarray(gnss_res))),
             "georeferenced_by": georef["georeferenced_by"],
             "seconds": round(seconds, 3),

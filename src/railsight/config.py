@@ -206,6 +206,93 @@ class ReconstructSettings(_Section):
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
 
 
+#: Gauge tolerance table, EN 13848-5 style: per line-speed band (up to ``max_speed_kph``),
+#: the alert limits and the immediate-action (``intervention``) limits of the
+#: gauge deviation from nominal (mm).  The immediate-action limits follow
+#: EN 13848-5's isolated-defect table; alert limits are an infrastructure
+#: manager's choice (these are typical).
+DEFAULT_GAUGE_TOLERANCES: list[list[float]] = [
+    [80.0, -7.0, 18.0, -11.0, 35.0],
+    [120.0, -5.0, 15.0, -9.0, 35.0],
+    [160.0, -4.0, 12.0, -8.0, 35.0],
+    [230.0, -3.0, 10.0, -7.0, 28.0],
+    [300.0, -3.0, 8.0, -5.0, 28.0],
+]
+
+
+class DetectSettings(_Section):
+    """Rails and gauge from the orthophoto: the paper's chain (classify, grey, Canny, dilate, Hough, eq. 7, Hough) and its extensions."""
+
+    method: Literal["railsight", "paper"] = Field(
+        "railsight", description="railsight: windows along the track, chained curves, sub-pixel running edges; paper: the plain chain per tile"
+    )
+    training: str | None = Field(
+        None, description="training polygons (GeoPackage/GeoJSON) with a 'class' field (track / non-track); null: bootstrap labels from rail pairs at gauge"
+    )
+    classifier: Literal["logistic", "forest"] = Field("logistic", description="scikit-learn pixel classifier: logistic regression (fast) or random forest")
+    training_samples: int = Field(40000, ge=1000, description="most labelled pixels used to train the classifier")
+    bootstrap_blocks: int = Field(4, ge=1, description="blocks searched for rail pairs to bootstrap training labels (without polygons)")
+    track_probability: float = Field(0.5, gt=0, lt=1, description="pixels whose track probability exceeds this are track")
+    canny_low: int = Field(60, ge=1, le=254, description="Canny lower hysteresis threshold on the classified grey image")
+    canny_high: int = Field(150, ge=2, le=255, description="Canny upper hysteresis threshold on the classified grey image")
+    dilate_px: int = Field(3, ge=1, le=15, description="side of the square kernel of the morphological dilation after Canny (px)")
+    dilate_iterations: int = Field(1, ge=0, le=5, description="dilation iterations (0: none)")
+    chain_gsd_m: float = Field(
+        0.02, gt=0, le=0.05, description="railsight method: classification and Hough run on the ortho resampled to this GSD when finer (speed); edges are measured at full resolution"
+    )
+    window_m: float = Field(4.0, ge=1.0, le=50.0, description="side of the Hough windows along the track (m); the paper method uses whole tiles")
+    window_overlap: float = Field(0.5, ge=0, lt=0.9, description="overlap of neighbouring Hough windows (fraction)")
+    hough_theta_deg: float = Field(0.25, gt=0, le=2, description="angle step of the Hough accumulator (degrees)")
+    hough_votes: float = Field(0.3, gt=0, le=1, description="Hough threshold as a fraction of the window side (votes per pixel of length)")
+    hough_max_lines: int = Field(60, ge=2, description="most Hough lines examined per window")
+    slope_tolerance_deg: float = Field(2.0, gt=0, le=20, description="slope constraint: lines must be within this of the window's dominant track direction (degrees)")
+    rail_head_width_m: float = Field(0.072, gt=0.02, lt=0.2, description="rail-head thickness t of eq. 7 (60E1: 72 mm)")
+    thickness_tolerance_px: float = Field(1.5, gt=0, le=5, description="eq. 7: edge pixels this close to distance 0 or t from a line count (px)")
+    partner_ratio: float = Field(0.4, gt=0, le=1, description="eq. 7: a rail edge needs at least this share of its pixels repeated at distance t")
+    min_segment_m: float = Field(0.8, gt=0, description="shortest rail piece kept from a window (m)")
+    max_gap_m: float = Field(1.0, gt=0, description="gaps in a rail's support up to this length are bridged (m)")
+    subpixel: bool = Field(True, description="locate the rail-head edges to a fraction of a pixel on cross profiles (railsight method)")
+    station_step_m: float = Field(0.25, gt=0.01, le=2, description="spacing of the cross profiles along a rail (m)")
+    smooth_m: float = Field(1.0, ge=0, le=10, description="running-mean length applied to measured rail edges (m); 0: none")
+    extend_m: float = Field(30.0, ge=0, description="follow a rail beyond its last window for up to this far while its head is found (m)")
+    min_contrast: float = Field(10.0, ge=0, description="least rail-head contrast on a cross profile (grey levels)")
+    link_gap_m: float = Field(2.0, gt=0, description="rail pieces whose ends are this close and aligned are chained (m)")
+    gauge_mm: float = Field(1435.0, gt=500, lt=2000, description="nominal track gauge (mm)")
+    pair_tolerance_mm: float = Field(60.0, gt=0, description="rails are paired into a track when their gauge is within this of nominal (mm)")
+    min_track_m: float = Field(2.0, gt=0, description="shortest paired stretch reported as a track (m)")
+    gauge_step_m: float = Field(1.0, gt=0, description="gauge reported every this along the centre line (m)")
+    tolerances: list[list[float]] = Field(
+        default_factory=lambda: [list(r) for r in DEFAULT_GAUGE_TOLERANCES],
+        description="gauge tolerance table rows [max_speed_kph, alert_low_mm, alert_high_mm, intervention_low_mm, intervention_high_mm]; the row for project.line_speed_kph applies",
+    )
+    block_px: int = Field(2048, ge=256, le=8192, description="the ortho is processed in blocks of this many pixels square (memory)")
+    max_gsd_m: float = Field(0.03, gt=0, description="refuse orthos coarser than this (m/px): a rail head must span 2 px or more")
+    reproject_crs: str | None = Field(None, description="read an ortho in a geographic or non-metric CRS reprojected to this projected CRS (EPSG:XXXX); null: refuse it")
+
+    @field_validator("tolerances")
+    @classmethod
+    def _check_tolerances(cls, rows: list[list[float]]) -> list[list[float]]:
+        if not rows:
+            raise ValueError("needs at least one row")
+        for row in rows:
+            if len(row) != 5 or not (row[3] <= row[1] <= 0 <= row[2] <= row[4]):
+                raise ValueError(
+                    "each row is [max_speed_kph, alert_low, alert_high, intervention_low, intervention_high] with "
+                    "intervention_low <= alert_low <= 0 <= alert_high <= intervention_high"
+                )
+        return sorted(rows, key=lambda r: r[0])
+
+    @field_validator("reproject_crs")
+    @classmethod
+    def _check_reproject(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        try:
+            return validate_crs(value)
+        except ParameterError as exc:
+            raise ValueError(exc.message) from None
+
+
 class Settings(_Section):
     """All settings of a project; one section per concern."""
 
@@ -215,6 +302,7 @@ class Settings(_Section):
     ingest: IngestSettings = Field(default_factory=IngestSettings)
     keyframes: KeyframesSettings = Field(default_factory=KeyframesSettings)
     reconstruct: ReconstructSettings = Field(default_factory=ReconstructSettings)
+    detect: DetectSettings = Field(default_factory=DetectSettings)
 
     def section_hash(self, name: str) -> str:
         """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.

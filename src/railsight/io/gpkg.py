@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from railsight.errors import ParameterError
 from railsight.io.atomic import atomic_path
 
-__all__ = ["Layer", "line_layer", "point_layer", "read_layer_names", "write_gpkg"]
+__all__ = ["Layer", "line_layer", "point_layer", "read_layer_names", "read_polygons", "write_gpkg"]
 
 
 @dataclass
@@ -36,11 +36,16 @@ class Layer:
         Shapely geometries, all of one type (Point, LineString ...), 2-D or 3-D.
     attributes
         Column name -> values (one per geometry).
+    geometry_type
+        OGR geometry type (``"LineString"``, ``"Point"`` ...) of a layer that
+        may be empty: an empty layer with a type is written (with its fields),
+        one without is skipped.
     """
 
     name: str
     geometries: Sequence[Any]
     attributes: Mapping[str, ArrayLike] = field(default_factory=dict)
+    geometry_type: str | None = None
 
 
 def point_layer(name: str, e: ArrayLike, n: ArrayLike, h: ArrayLike | None = None,
@@ -76,7 +81,8 @@ def write_gpkg(path: str | os.PathLike[str], layers: Sequence[Layer], crs: str) 
     path
         Target ``.gpkg``.
     layers
-        The layers; an empty layer (no geometries) is skipped.
+        The layers; an empty layer (no geometries) is written empty when it
+        names its ``geometry_type``, else skipped.
     crs
         CRS of all coordinates, e.g. ``EPSG:32636``.
 
@@ -93,6 +99,15 @@ def write_gpkg(path: str | os.PathLike[str], layers: Sequence[Layer], crs: str) 
         for layer in layers:
             count = len(layer.geometries)
             if count == 0:
+                if layer.geometry_type is None:
+                    continue
+                names = list(layer.attributes)
+                data = [np.asarray(layer.attributes[k]) for k in names]
+                data = [a.astype(object) if a.dtype.kind in "US" else a for a in data]
+                pyogrio.raw.write(
+                    str(tmp), np.array([], dtype=object), data, names, layer=layer.name, driver="GPKG",
+                    geometry_type=layer.geometry_type, crs=crs, append=tmp.exists(),
+                )
                 continue
             types = {g.geom_type for g in layer.geometries}
             if len(types) != 1:
@@ -117,3 +132,50 @@ def read_layer_names(path: str | os.PathLike[str]) -> list[str]:
     import pyogrio.raw
 
     return [str(row[0]) for row in pyogrio.list_layers(str(path))]
+
+
+def read_polygons(
+    path: str | os.PathLike[str], field_name: str = "class"
+) -> tuple[list[Any], list[Any], str | None]:
+    """Polygons and one attribute of a vector file (GeoPackage, GeoJSON, shapefile ...), e.g. training areas.
+
+    Returns
+    -------
+    geometries
+        Shapely (multi)polygons.
+    values
+        The ``field_name`` value of each.
+    crs
+        The file's CRS (``EPSG:XXXX`` or WKT), None when it has none.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file.
+    FormatError
+        No ``field_name`` field, or geometries that are not polygons.
+    """
+    import pyogrio
+    import pyogrio.raw
+
+    from railsight.errors import FormatError, InputError
+
+    target = Path(path)
+    if not target.is_file():
+        raise InputError(f"{target}: no such file", hint="give a GeoPackage or GeoJSON of training polygons")
+    try:
+        meta, _, wkb, values = pyogrio.raw.read(str(target))
+    except Exception:  # pyogrio raises several kinds for an unreadable file
+        raise InputError(f"{target}: not a vector file OGR can read", hint="give a GeoPackage or GeoJSON") from None
+    fields = [str(f) for f in meta["fields"]]
+    if field_name not in fields:
+        raise FormatError(
+            f"{target}: no '{field_name}' field (fields: {', '.join(fields) or 'none'})",
+            hint="digitise polygons with a 'class' field: track / non-track",
+        )
+    geoms = list(shapely.from_wkb(wkb)) if wkb is not None else []
+    bad = sorted({g.geom_type for g in geoms if g is None or g.geom_type not in ("Polygon", "MultiPolygon")})
+    if bad:
+        raise FormatError(f"{target}: training areas must be polygons, found {', '.join(bad)}")
+    crs = meta.get("crs")
+    return geoms, list(values[fields.index(field_name)]), (str(crs) if crs else None)

@@ -97,6 +97,12 @@ class WorldSpec:
         ``mast_offset_m`` from that track's centre line.
     target_spacing_m, target_size_m, target_offset_m, target_start_m, target_dictionary
         ArUco ground-control targets, alternately left/right, starting on the left.
+    cable_trough_d_m, cable_trough_width_m
+        A covered concrete cable trough beside the line (a parallel
+        distractor for rail detection): lateral offset of its centre from the
+        main track's centre line (None: none) and its width.  Flush with the
+        ground; only the top-down orthophoto renderer (:mod:`railsight.sim.ortho`)
+        draws it, so camera renders are unchanged.
     seed
         Seed of every random choice (texture, sleeper shading, small target jitter).
     """
@@ -130,6 +136,8 @@ class WorldSpec:
     target_offset_m: float = 3.0
     target_start_m: float = 15.0
     target_dictionary: str = "DICT_4X4_50"
+    cable_trough_d_m: float | None = None
+    cable_trough_width_m: float = 0.45
     seed: int = 0
 
 
@@ -195,6 +203,10 @@ def _check_spec(spec: WorldSpec) -> None:
         raise ParameterError(f"world sleeper_width_m={spec.sleeper_width_m} must be below sleeper_pitch_m")
     if spec.second_track not in (None, "left", "right"):
         raise ParameterError(f"world second_track={spec.second_track!r} must be None, 'left' or 'right'")
+    if spec.cable_trough_d_m is not None and not (
+        math.isfinite(spec.cable_trough_d_m) and 0.05 <= spec.cable_trough_width_m <= 2.0
+    ):
+        raise ParameterError("world cable_trough_d_m must be finite and cable_trough_width_m in [0.05, 2] m")
     if spec.mast_side not in ("left", "right", "both"):
         raise ParameterError(f"world mast_side={spec.mast_side!r} must be 'left', 'right' or 'both'")
     if spec.second_track and spec.track_spacing_m < spec.sleeper_length_m + 0.5:

@@ -1,0 +1,672 @@
+"""The paper's rail-detection chain on orthophoto pixels, as pure functions.
+
+Section 2.4 of the paper: supervised classification into track / non-track,
+grey scale, Canny, morphological dilation, the Hough transform in (ρ, θ), a
+slope constraint and the rail-head thickness constraint through the normal
+distance of eq. 7, and Hough again for the final lines.  Here each step is a
+function on arrays (pixel coordinates, ``x`` right, ``y`` down) so it can be
+tested alone and configured from :class:`railsight.config.DetectSettings`:
+
+* :func:`pixel_features`, :func:`bootstrap_labels`, :func:`rasterize_training`,
+  :func:`train_classifier`, :func:`classify` — the scikit-learn pixel
+  classifier on colour and texture features; without training polygons its
+  labels are bootstrapped from the geometric prior that rails come in
+  parallel pairs at gauge distance;
+* :func:`edge_image` — Canny and dilation of the classified grey image;
+* :func:`hough_lines`, :func:`slope_constraint`, :func:`normal_distance`
+  (eq. 7), :func:`thickness_constraint`, :func:`final_lines` — per window;
+* :func:`window_segments` — the whole per-window chain, returning rail-head
+  centre-line segments.
+
+A rail head seen from above is a bright band of width ``t``: its two edges
+are parallel Hough lines ``t`` apart.  The thickness constraint keeps a line
+only when enough edge pixels lie at normal distance ``t`` from it (eq. 7) and
+turns both edges' pixels into "rail points" on the head's centre line; the
+second Hough transform on those points gives the final rail lines.  A single
+edge (the side of a cable trough, a sleeper end, a field boundary) has no
+partner at ``t`` and is rejected.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import DetectSettings
+
+FloatArray = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+#: Names of the classifier's features, in the order of :func:`pixel_features`.
+FEATURE_NAMES = ("red", "green", "blue", "grey", "top_hat", "black_hat", "local_std", "gradient")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A rail-head centre-line segment found in a window (pixel coordinates of the image).
+
+    Attributes
+    ----------
+    p0, p1
+        End points ``(x, y)``.
+    votes
+        Rail points supporting it.
+    rho, theta
+        The final Hough line in image coordinates (``x cos θ + y sin θ = ρ``).
+    """
+
+    p0: tuple[float, float]
+    p1: tuple[float, float]
+    votes: int
+    rho: float
+    theta: float
+
+    @property
+    def length(self) -> float:
+        """Length in pixels."""
+        return math.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1])
+
+
+# --------------------------------------------------------------------------- classification
+def grey(rgb: U8) -> U8:
+    """Grey scale of an RGB image (ITU-R BT.601 weights, as OpenCV)."""
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+
+
+def _odd(n: float) -> int:
+    k = max(3, int(round(n)))
+    return k if k % 2 else k + 1
+
+
+def pixel_features(rgb: U8, gsd_m: float, head_width_m: float) -> NDArray[np.float32]:
+    """Colour and texture features per pixel, ``(H, W, F)`` float32 scaled to about 0..1.
+
+    Colour: R, G, B and grey.  Texture at the rail-head scale: the white and
+    black top-hat (grey minus its opening / closing by a disc twice the head
+    width: thin bright or dark lines), the local standard deviation (rough
+    ballast vs smooth steel and concrete) and the gradient magnitude.
+    """
+    img = np.ascontiguousarray(rgb)
+    g = grey(img)
+    t_px = head_width_m / gsd_m
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2)
+    top = cv2.morphologyEx(g, cv2.MORPH_TOPHAT, k)
+    black = cv2.morphologyEx(g, cv2.MORPH_BLACKHAT, k)
+    gf = g.astype(np.float32)
+    box = _odd(t_px)
+    mean = cv2.blur(gf, (box, box))
+    sq = cv2.blur(gf * gf, (box, box))
+    std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+    gx = cv2.Sobel(gf, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gf, cv2.CV_32F, 0, 1, ksize=3)
+    grad = np.sqrt(gx * gx + gy * gy) * np.float32(1.0 / 8.0)
+    feats = np.empty((*g.shape, len(FEATURE_NAMES)), np.float32)
+    feats[..., :3] = img
+    feats[..., 3] = gf
+    feats[..., 4] = top
+    feats[..., 5] = black
+    feats[..., 6] = std
+    feats[..., 7] = grad
+    feats *= np.float32(1.0 / 255.0)
+    return feats
+
+
+def draw_segments(shape: tuple[int, int], segments: list[Segment], width_px: float, value: int = 255) -> U8:
+    """Rasterise segments as bands ``width_px`` wide (uint8 mask)."""
+    out = np.zeros(shape, np.uint8)
+    thick = max(1, int(round(width_px)))
+    for s in segments:
+        p0 = (int(round(s.p0[0] * 16)), int(round(s.p0[1] * 16)))
+        p1 = (int(round(s.p1[0] * 16)), int(round(s.p1[1] * 16)))
+        cv2.line(out, p0, p1, value, thick, cv2.LINE_8, shift=4)
+    return out
+
+
+def gauge_pairs(segments: list[Segment], gauge_px: float, tolerance_px: float, max_angle_deg: float = 1.5) -> list[int]:
+    """Indices of segments that have a parallel partner at head-centre distance ``gauge_px`` (± tolerance).
+
+    The geometric prior of a track: its two rails are parallel, one gauge
+    plus one head width apart (centre to centre).
+    """
+    keep: set[int] = set()
+    for i, a in enumerate(segments):
+        ma = 0.5 * np.add(a.p0, a.p1)
+        for j in range(i + 1, len(segments)):
+            b = segments[j]
+            dth = abs(((a.theta - b.theta) + math.pi / 2) % math.pi - math.pi / 2)
+            if math.degrees(dth) > max_angle_deg:
+                continue
+            mb = 0.5 * np.add(b.p0, b.p1)
+            # Normal distance of b's midpoint from a's line (eq. 7 with a's normal).
+            dist = abs(normal_distance(a.rho, a.theta, np.array([mb[0]]), np.array([mb[1]]))[0])
+            along = abs(float(np.dot(mb - ma, (-math.sin(a.theta), math.cos(a.theta)))))
+            if abs(dist - gauge_px) <= tolerance_px and along <= 0.5 * (a.length + b.length):
+                keep.update((i, j))
+    return sorted(keep)
+
+
+def bootstrap_labels(
+    rgb: U8, valid: NDArray[np.bool_], gsd_m: float, settings: DetectSettings
+) -> tuple[NDArray[np.int8], int]:
+    """Training labels from the geometric prior: rails come in parallel pairs at gauge distance.
+
+    The chain runs once on the plain grey image (no classifier yet); the rail
+    heads it finds that have a partner one gauge away are labelled track (1),
+    pixels farther than three head widths from any of them non-track (0), the
+    rest unknown (-1).
+
+    Returns
+    -------
+    labels
+        ``(H, W)`` int8.
+    pairs
+        Number of paired rail segments found (0: no track seen).
+    """
+    t_px = settings.rail_head_width_m / gsd_m
+    g = grey(rgb)
+    g = np.where(valid, g, np.uint8(int(np.median(g[valid])) if valid.any() else 0))
+    # Thin bright lines only (white top-hat at the head scale): rails stand out, sleepers and fields do not.
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2)
+    top = cv2.morphologyEx(g, cv2.MORPH_TOPHAT, k)
+    top = cv2.normalize(top, None, 0, 255, cv2.NORM_MINMAX) if top.max() > 0 else top
+    edges, dil = edge_image(top, 60, 150, settings.dilate_px, settings.dilate_iterations)
+    inner = _eroded(valid)
+    edges &= inner
+    dil &= inner
+    segs = all_window_segments(dil, edges, gradient(top), gsd_m, settings, settings.window_m, settings.window_overlap)
+    segs = [sg for sg in segs if sg.length >= 0.5 * settings.window_m / gsd_m]
+    gauge_px = (settings.gauge_mm / 1000.0 + settings.rail_head_width_m) / gsd_m
+    idx = gauge_pairs(segs, gauge_px, max(2.0, settings.pair_tolerance_mm / 1000.0 / gsd_m))
+    labels = np.where(valid, 0, -1).astype(np.int8)
+    if not idx:
+        return labels, 0
+    paired = [segs[i] for i in idx]
+    unsure = draw_segments(valid.shape, paired, 6 * t_px)
+    head = draw_segments(valid.shape, paired, max(1.0, t_px - 2.0))
+    labels[unsure > 0] = -1
+    labels[(head > 0) & valid] = 1
+    return labels, len(idx)
+
+
+def rasterize_training(
+    polygons: list[Any], classes: list[int], transform: Any, shape: tuple[int, int]
+) -> NDArray[np.int8]:
+    """Labels from training polygons: 1 track, 0 non-track, -1 outside every polygon.
+
+    Parameters
+    ----------
+    polygons
+        Shapely polygons in the raster's CRS.
+    classes
+        1 (track) or 0 (non-track) per polygon.
+    transform
+        Affine transform of the raster window.
+    shape
+        ``(H, W)`` of the window.
+    """
+    from rasterio.features import rasterize
+
+    if not polygons:
+        return np.full(shape, -1, np.int8)
+    # Non-track first, so that track polygons drawn over them win.
+    order = sorted(range(len(polygons)), key=lambda i: classes[i])
+    shapes = [(polygons[i], int(classes[i])) for i in order]
+    return rasterize(shapes, out_shape=shape, transform=transform, fill=-1, dtype="int16").astype(np.int8)
+
+
+def sample_labels(
+    features: NDArray[np.float32], labels: NDArray[np.int8], max_samples: int, rng: np.random.Generator
+) -> tuple[NDArray[np.float32], NDArray[np.int8]]:
+    """A balanced random sample (at most a quarter track pixels... three quarters non-track) of labelled pixels."""
+    pos = np.flatnonzero(labels.ravel() == 1)
+    neg = np.flatnonzero(labels.ravel() == 0)
+    n_pos = min(pos.size, max_samples // 4)
+    n_neg = min(neg.size, max_samples - n_pos)
+    take = np.concatenate([rng.choice(pos, n_pos, replace=False), rng.choice(neg, n_neg, replace=False)])
+    flat = features.reshape(-1, features.shape[-1])
+    return flat[take], labels.ravel()[take]
+
+
+def train_classifier(x: NDArray[np.float32], y: NDArray[np.int8], kind: str = "logistic", seed: int = 0) -> Any:
+    """Fit a scikit-learn track / non-track pixel classifier.
+
+    Parameters
+    ----------
+    x, y
+        Feature rows and labels (1 track, 0 non-track).
+    kind
+        ``"logistic"`` (logistic regression on standardised features) or
+        ``"forest"`` (random forest).
+    """
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if kind == "forest":
+        model = RandomForestClassifier(n_estimators=24, max_depth=12, min_samples_leaf=5, n_jobs=1, random_state=seed)
+    else:
+        model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=300, C=1.0))
+    model.fit(x, y)
+    return model
+
+
+def _linear_weights(model: Any) -> tuple[NDArray[np.float32], np.float32] | None:
+    """``(w, b)`` with ``logit = x @ w + b`` for a StandardScaler + LogisticRegression pipeline, else None."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if not isinstance(model, Pipeline) or len(model.steps) != 2:
+        return None
+    scaler, lr = model.steps[0][1], model.steps[1][1]
+    if not isinstance(scaler, StandardScaler) or not isinstance(lr, LogisticRegression) or lr.coef_.shape[0] != 1:
+        return None
+    scale = np.where(scaler.scale_ > 0, scaler.scale_, 1.0)
+    w = lr.coef_[0] / scale
+    b = float(lr.intercept_[0]) - float(np.sum(w * scaler.mean_))
+    return w.astype(np.float32), np.float32(b)
+
+
+def classify(model: Any, features: NDArray[np.float32], valid: NDArray[np.bool_], chunk: int = 1 << 18) -> U8:
+    """Track probability per pixel as a grey image (0..255; invalid pixels 0).
+
+    A standardised logistic regression is evaluated directly (scaler folded
+    into the weights, float32): the same probabilities as ``predict_proba``
+    at a fraction of the cost on millions of pixels.
+    """
+    linear = _linear_weights(model)
+    if linear is not None:
+        w, b = linear
+        z = features.reshape(-1, features.shape[-1]) @ w + b
+        p = np.float32(255.0) / (np.float32(1.0) + np.exp(-np.clip(z, -30, 30)))
+        return np.where(valid, (p.reshape(valid.shape) + 0.5).astype(np.uint8), 0).astype(np.uint8)
+    flat = features.reshape(-1, features.shape[-1])
+    ok = np.flatnonzero(valid.ravel())
+    out = np.zeros(flat.shape[0], np.uint8)
+    for i in range(0, ok.size, chunk):
+        idx = ok[i : i + chunk]
+        p = model.predict_proba(flat[idx])[:, 1]
+        out[idx] = np.clip(p * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return out.reshape(valid.shape)
+
+
+# --------------------------------------------------------------------------- edges and lines
+def _eroded(valid: NDArray[np.bool_], px: int = 5) -> NDArray[np.bool_]:
+    k = np.ones((px, px), np.uint8)
+    return cv2.erode(valid.astype(np.uint8), k).astype(bool)
+
+
+def gradient(grey_img: U8) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Sobel gradient ``(gx, gy)`` of a grey image (the direction Canny's edges have)."""
+    g = grey_img.astype(np.float32)
+    return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+
+
+def edge_image(grey_img: U8, low: int, high: int, dilate_px: int, iterations: int) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Canny edges and their morphological dilation (both bool)."""
+    edges = cv2.Canny(grey_img, low, high, L2gradient=True)
+    if iterations > 0:
+        dil = cv2.dilate(edges, np.ones((dilate_px, dilate_px), np.uint8), iterations=iterations)
+    else:
+        dil = edges
+    return edges > 0, dil > 0
+
+
+def hough_lines(
+    mask: NDArray[np.bool_], theta_deg: float, threshold: int, max_lines: int, around: float | None = None,
+    tolerance_deg: float = 90.0,
+) -> FloatArray:
+    """Standard Hough transform (OpenCV) of a binary image: ``(N, 2)`` ``(ρ, θ)``, strongest first.
+
+    ``x cos θ + y sin θ = ρ`` with θ in [0, π) (OpenCV's convention).  With
+    ``around``, only θ within ``tolerance_deg`` of it are accumulated (the
+    slope constraint applied inside the transform: far fewer cells to fill).
+    """
+    img = mask.astype(np.uint8)
+    step = math.radians(theta_deg)
+    thr = max(1, int(threshold))
+    if around is None or tolerance_deg >= 90.0:
+        ranges = [(0.0, math.pi)]
+    else:
+        tol = math.radians(tolerance_deg) + step
+        lo, hi = around - tol, around + tol
+        ranges = [(max(0.0, lo), min(math.pi, hi))]
+        if lo < 0:
+            ranges.append((lo + math.pi, math.pi))
+        if hi > math.pi:
+            ranges.append((0.0, hi - math.pi))
+    found = []
+    for lo, hi in ranges:
+        if hi - lo < step:
+            continue
+        res = cv2.HoughLinesWithAccumulator(img, 1.0, step, thr, min_theta=lo, max_theta=hi)
+        if res is not None:
+            found.append(res.reshape(-1, 3).astype(np.float64))
+    if not found:
+        return np.zeros((0, 2))
+    lines = np.concatenate(found)
+    lines = lines[np.argsort(-lines[:, 2], kind="stable")]
+    return lines[:max_lines, :2]
+
+
+def _angle_diff(a: FloatArray | float, b: float) -> FloatArray:
+    """Unsigned difference of line directions (mod π)."""
+    return np.abs((np.asarray(a) - b + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def dominant_direction(lines: FloatArray, tolerance_deg: float) -> float | None:
+    """The θ shared (within tolerance) by the most lines, rank-weighted (strongest first)."""
+    if len(lines) == 0:
+        return None
+    th = lines[:, 1]
+    weights = 1.0 / (1.0 + np.arange(len(th)))
+    tol = math.radians(tolerance_deg)
+    score = [float(np.sum(weights[_angle_diff(th, t) <= tol])) for t in th]
+    return float(th[int(np.argmax(score))])
+
+
+def slope_constraint(lines: FloatArray, direction: float, tolerance_deg: float) -> NDArray[np.bool_]:
+    """The paper's slope constraint: lines within ``tolerance_deg`` of the track direction ``direction`` (θ)."""
+    if len(lines) == 0:
+        return np.zeros(0, bool)
+    return _angle_diff(lines[:, 1], direction) <= math.radians(tolerance_deg)
+
+
+def normal_distance(rho: float, theta: float, x: FloatArray, y: FloatArray) -> FloatArray:
+    """Eq. 7: signed normal distance ``D = (a x + b y + c) / sqrt(a² + b²)`` of points from a line.
+
+    The Hough line ``x cos θ + y sin θ = ρ`` is ``a x + b y + c = 0`` with
+    ``a = cos θ``, ``b = sin θ``, ``c = -ρ``.
+    """
+    a, b, c = math.cos(theta), math.sin(theta), -rho
+    return (a * x + b * y + c) / math.hypot(a, b)
+
+
+def thickness_constraint(
+    rho: float,
+    theta: float,
+    ex: FloatArray,
+    ey: FloatArray,
+    gcos: FloatArray,
+    t_px: float,
+    tolerance_px: float,
+    min_ratio: float,
+    min_support: int = 1,
+) -> tuple[int, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Eq. 7 thickness test of one line against the edge pixels ``(ex, ey)``.
+
+    A rail head is a bright band ``t`` wide: an edge on the line whose grey
+    gradient points across the line towards the head (side ``σ`` of the
+    normal), and a partner edge at normal distance ``D = σ t`` whose gradient
+    points back.  ``gcos`` is the cosine between each edge pixel's gradient and
+    the line's normal ``(cos θ, sin θ)``; pixels whose gradient is not across the
+    line (``|gcos| < 0.8``: texture, corners) do not count.
+
+    Returns
+    -------
+    side
+        ``σ`` = +1 / -1: the head lies at ``D = +t/2`` / ``-t/2``; 0: no partner
+        at distance ``t`` — not a rail edge (a single edge, however thick).
+    on_line, on_partner
+        Masks of the edge pixels on the line and on its partner.
+    """
+    d = normal_distance(rho, theta, ex, ey)
+    across = np.abs(gcos) >= 0.8
+    near = (np.abs(d) <= tolerance_px) & across
+    best: tuple[int, NDArray[np.bool_], NDArray[np.bool_]] = (0, near, np.zeros_like(near))
+    best_score = 0
+    for side in (1, -1):
+        on_line = near & (side * gcos > 0)
+        partner = (np.abs(d - side * t_px) <= tolerance_px) & across & (side * gcos < 0)
+        n0, n1 = int(on_line.sum()), int(partner.sum())
+        if n0 < min_support or n1 < min_ratio * n0:
+            continue
+        score = min(n0, n1)
+        if score > best_score:
+            best, best_score = (side, on_line, partner), score
+    return best
+
+
+def rail_points(
+    lines: FloatArray,
+    ex: FloatArray,
+    ey: FloatArray,
+    gcos_of: Any,
+    shape: tuple[int, int],
+    t_px: float,
+    tolerance_px: float,
+    min_ratio: float,
+    min_support: int = 1,
+) -> U8:
+    """The image of rail points: both edges of each line passing the thickness constraint, moved onto the head centre.
+
+    ``gcos_of(theta)`` gives the gradient-normal cosines of the edge pixels for a line direction.
+    """
+    out = np.zeros(shape, np.uint8)
+    h, w = shape
+    for rho, theta in lines:
+        side, on_line, on_partner = thickness_constraint(
+            rho, theta, ex, ey, gcos_of(theta), t_px, tolerance_px, min_ratio, min_support
+        )
+        if side == 0:
+            continue
+        a, b = math.cos(theta), math.sin(theta)
+        # Move each pixel along the normal to D = side * t / 2 (the head's centre line).
+        for sel in (on_line, on_partner):
+            xs, ys = ex[sel], ey[sel]
+            shift = side * 0.5 * t_px - normal_distance(rho, theta, xs, ys)
+            px = np.rint(xs + shift * a).astype(np.intp)
+            py = np.rint(ys + shift * b).astype(np.intp)
+            ok = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+            out[py[ok], px[ok]] = 1
+    return out
+
+
+def final_lines(
+    points: U8, theta_deg: float, threshold: int, max_lines: int, min_separation_px: float,
+    around: float | None = None, tolerance_deg: float = 90.0,
+) -> FloatArray:
+    """Hough again on the rail points, with duplicates (nearly the same ρ and θ) suppressed."""
+    lines = hough_lines(points > 0, theta_deg, threshold, max_lines, around, tolerance_deg)
+    kept: list[tuple[float, float]] = []
+    for rho, th in lines:
+        dup = False
+        for r2, t2 in kept:
+            dth = float(_angle_diff(th, t2))
+            r_cmp = r2 if abs(th - t2) < math.pi / 2 else -r2  # θ wraps at π with ρ changing sign
+            if dth < math.radians(3.0) and abs(rho - r_cmp) < min_separation_px:
+                dup = True
+                break
+        if not dup:
+            kept.append((float(rho), float(th)))
+    return np.array(kept).reshape(-1, 2)
+
+
+def line_extents(
+    rho: float, theta: float, px: FloatArray, py: FloatArray, tolerance_px: float, max_gap_px: float, min_length_px: float
+) -> list[tuple[tuple[float, float], tuple[float, float], int]]:
+    """Pieces of a line supported by points: ``[(p0, p1, count)]``, split at gaps longer than ``max_gap_px``."""
+    d = normal_distance(rho, theta, px, py)
+    near = np.abs(d) <= tolerance_px
+    if not near.any():
+        return []
+    a, b = math.cos(theta), math.sin(theta)
+    along = np.sort(-b * px[near] + a * py[near])
+    breaks = np.flatnonzero(np.diff(along) > max_gap_px)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [along.size - 1]])
+    out = []
+    for s, e in zip(starts, ends, strict=True):
+        u0, u1 = float(along[s]), float(along[e])
+        if u1 - u0 < min_length_px:
+            continue
+        # Foot points on the line: ρ (a, b) + u (-b, a).
+        p0 = (rho * a - u0 * b, rho * b + u0 * a)
+        p1 = (rho * a - u1 * b, rho * b + u1 * a)
+        out.append((p0, p1, int(e - s + 1)))
+    return out
+
+
+def orientation_peaks(
+    gx: FloatArray, gy: FloatArray, count: int = 2, separation_deg: float = 10.0
+) -> list[float]:
+    """The strongest edge-normal directions θ (radians, [0, π)) of a set of edge pixels.
+
+    A histogram of gradient directions (mod π) weighted by gradient magnitude,
+    smoothed over ±1°, and its ``count`` highest peaks at least
+    ``separation_deg`` apart.  Rails and sleeper ends share the track's normal
+    direction; random texture spreads evenly.
+    """
+    if gx.size == 0:
+        return []
+    ang = np.mod(np.arctan2(gy, gx), math.pi)
+    hist, _ = np.histogram(ang, bins=180, range=(0.0, math.pi), weights=np.hypot(gx, gy))
+    hist = np.convolve(np.concatenate([hist[-2:], hist, hist[:2]]), np.ones(5) / 5.0, mode="valid")
+    out: list[float] = []
+    order = np.argsort(hist)[::-1]
+    for i in order:
+        th = (i + 0.5) * math.pi / 180.0
+        if all(math.degrees(float(_angle_diff(th, o))) >= separation_deg for o in out):
+            out.append(th)
+        if len(out) >= count:
+            break
+    return out
+
+
+def window_segments(
+    dilated: NDArray[np.bool_],
+    edges: NDArray[np.bool_],
+    gradient: tuple[NDArray[np.float32], NDArray[np.float32]],
+    gsd_m: float,
+    settings: DetectSettings,
+    offset: tuple[int, int] = (0, 0),
+    directions: list[float] | None = None,
+    oriented: bool = True,
+) -> list[Segment]:
+    """The paper's chain after Canny and dilation, in one window.
+
+    Hough on the dilated edges, the slope constraint (lines within
+    ``slope_tolerance_deg`` of the window's dominant track direction), the
+    thickness constraint of eq. 7 on the raw edge pixels, Hough again on the
+    rail points, and the supported extent of each final line.
+
+    Parameters
+    ----------
+    dilated, edges
+        The window's dilated and raw Canny edges.
+    gradient
+        ``(gx, gy)`` of the grey image Canny ran on (window).
+    gsd_m
+        Metres per pixel.
+    settings
+        Thresholds.
+    offset
+        The window's top-left ``(x, y)`` in the image the segments are returned in.
+    directions
+        Candidate track normal directions θ; None: the strongest Hough line's
+        (plain chain) or the two strongest edge orientations (``oriented``).
+    oriented
+        Apply the slope constraint to edge pixels before the Hough transform too
+        (only edges whose gradient is across the candidate direction vote), so
+        that dense texture (ballast at 1 cm) cannot outvote a rail; False: the
+        paper's plain chain.
+    """
+    h, w = dilated.shape
+    side = max(h, w)
+    threshold = int(settings.hough_votes * side)
+    ey, ex = np.nonzero(edges)
+    gx = gradient[0][ey, ex].astype(np.float64)
+    gy = gradient[1][ey, ex].astype(np.float64)
+    gn = np.hypot(gx, gy) + 1e-9
+    ux, uy = gx / gn, gy / gn
+    t_px = settings.rail_head_width_m / gsd_m
+    tol = math.radians(settings.slope_tolerance_deg)
+    kernel = np.ones((settings.dilate_px, settings.dilate_px), np.uint8)
+
+    def gcos_of(theta: float) -> FloatArray:
+        return ux * math.cos(theta) + uy * math.sin(theta)
+
+    if oriented:
+        dirs = directions if directions is not None else orientation_peaks(gx, gy)
+        candidates = []
+        for th in dirs:
+            sel = np.abs(gcos_of(th)) >= math.cos(tol)
+            img = np.zeros((h, w), np.uint8)
+            img[ey[sel], ex[sel]] = 1
+            if settings.dilate_iterations > 0:
+                img = cv2.dilate(img, kernel, iterations=settings.dilate_iterations)
+            lines = hough_lines(
+                img > 0, settings.hough_theta_deg, threshold, settings.hough_max_lines, th, settings.slope_tolerance_deg
+            )
+            if len(lines):
+                candidates.append((th, lines[slope_constraint(lines, th, settings.slope_tolerance_deg)]))
+    else:
+        lines = hough_lines(dilated, settings.hough_theta_deg, threshold, settings.hough_max_lines)
+        if len(lines) == 0:
+            return []
+        dom = directions[0] if directions else float(lines[0, 1])
+        candidates = [(dom, lines[slope_constraint(lines, dom, settings.slope_tolerance_deg)])]
+    fx = ex.astype(np.float64)
+    fy = ey.astype(np.float64)
+    ox, oy = offset
+    out: list[Segment] = []
+    for dom, lines in candidates:
+        pts = rail_points(
+            lines, fx, fy, gcos_of, (h, w), t_px, settings.thickness_tolerance_px, settings.partner_ratio,
+            min_support=max(3, int(0.25 * settings.min_segment_m / gsd_m)),
+        )
+        if not pts.any():
+            continue
+        finals = final_lines(
+            pts, settings.hough_theta_deg, max(1, threshold // 2), settings.hough_max_lines, 0.75 * t_px,
+            around=dom if oriented else None, tolerance_deg=settings.slope_tolerance_deg,
+        )
+        if len(finals) == 0:
+            continue
+        finals = finals[slope_constraint(finals, dom, settings.slope_tolerance_deg)]
+        qy, qx = np.nonzero(pts)
+        qx = qx.astype(np.float64)
+        qy = qy.astype(np.float64)
+        for rho, theta in finals:
+            for p0, p1, n in line_extents(
+                rho, theta, qx, qy, 1.5, settings.max_gap_m / gsd_m, settings.min_segment_m / gsd_m
+            ):
+                rho_img = rho + ox * math.cos(theta) + oy * math.sin(theta)
+                out.append(Segment((p0[0] + ox, p0[1] + oy), (p1[0] + ox, p1[1] + oy), n, rho_img, theta))
+    return out
+
+
+def all_window_segments(
+    dilated: NDArray[np.bool_],
+    edges: NDArray[np.bool_],
+    gradient: tuple[NDArray[np.float32], NDArray[np.float32]],
+    gsd_m: float,
+    settings: DetectSettings,
+    window_m: float,
+    overlap: float,
+    oriented: bool = True,
+) -> list[Segment]:
+    """:func:`window_segments` over a grid of windows of side ``window_m`` overlapping by ``overlap``."""
+    h, w = dilated.shape
+    side = max(16, int(round(window_m / gsd_m)))
+    step = max(8, int(round(side * (1.0 - overlap))))
+    out: list[Segment] = []
+    rows = range(0, max(1, h - side + step), step) if h > side else [0]
+    cols = range(0, max(1, w - side + step), step) if w > side else [0]
+    min_edges = int(settings.hough_votes * side)
+    for r in rows:
+        for c in cols:
+            dil = dilated[r : r + side, c : c + side]
+            if int(np.count_nonzero(dil)) < min_edges:
+                continue
+            grad = (gradient[0][r : r + side, c : c + side], gradient[1][r : r + side, c : c + side])
+            out += window_segments(
+                dil, edges[r : r + side, c : c + side], grad, gsd_m, settings, offset=(c, r), oriented=oriented
+            )
+    return out

@@ -1,0 +1,688 @@
+"""Beyond the paper: rails as chained sub-pixel polylines, paired into tracks, gauge and its tolerance class.
+
+* :func:`chain_segments` joins the straight window segments of
+  :mod:`railsight.core.rails` that continue one another into ordered
+  polylines (curves are chains of short chords);
+* :func:`refine_rail` measures each rail on cross profiles every
+  ``station_step_m`` at full resolution: the two edges of the head at the
+  50 % level between head and background (sub-pixel), the head centre, and
+  follows the rail beyond its last window while the head is still found;
+* :func:`link_pieces` chains pieces across processing blocks;
+* :func:`pair_rails` pairs rails into tracks by gauge;
+* :func:`track_geometry` gives the centre line and the gauge (running-edge
+  distance, the standard definition) every ``gauge_step_m``;
+* :func:`gauge_status` and :func:`defect_stretches` class each gauge value
+  against the tolerance table for the line speed.
+
+Pixel arrays use ``(x, y)`` = (column, row); world arrays ``(e, n)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import DetectSettings
+from railsight.core.rails import Segment
+
+FloatArray = NDArray[np.float64]
+
+STATUS_ORDER = ("ok", "alert", "intervention")
+
+
+@dataclass
+class RailPiece:
+    """A measured rail (world or pixel coordinates, ordered along the rail).
+
+    Attributes
+    ----------
+    centre
+        ``(N, 2)`` head centre line.
+    left, right
+        ``(N, 2)`` head edges on the left / right of the direction of the piece.
+    """
+
+    centre: FloatArray
+    left: FloatArray
+    right: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.centre.shape[0])
+
+    def reversed(self) -> RailPiece:
+        """The same rail, the other way round (left and right swap)."""
+        return RailPiece(self.centre[::-1].copy(), self.right[::-1].copy(), self.left[::-1].copy())
+
+    @property
+    def length(self) -> float:
+        """Length along the centre line."""
+        return float(np.sum(np.hypot(*np.diff(self.centre, axis=0).T))) if len(self) > 1 else 0.0
+
+
+@dataclass
+class Track:
+    """One track: its rails, centre line and gauge every ``gauge_step_m``.
+
+    Attributes
+    ----------
+    left, right
+        The rails (left / right in the direction of increasing chainage).
+    centerline
+        ``(N, 2)`` centre line between the running edges.
+    chainage_m, gauge_mm, points
+        Gauge points: chainage along the centre line, running-edge distance,
+        and ``(K, 2)`` positions on the centre line.
+    """
+
+    left: RailPiece
+    right: RailPiece
+    centerline: FloatArray
+    chainage_m: FloatArray
+    gauge_mm: FloatArray
+    points: FloatArray
+    extras: dict[str, FloatArray] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- chaining in a block
+def _union_find(n: int, pairs: list[tuple[int, int]]) -> list[list[int]]:
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pairs:
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[ri] = rj
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return list(groups.values())
+
+
+def chain_segments(segments: list[Segment], gsd_m: float, settings: DetectSettings) -> list[FloatArray]:
+    """Join segments that continue one another into ordered polylines (pixel coordinates).
+
+    Two segments belong to one rail when their directions agree within twice
+    the slope tolerance, an end of one lies within a few centimetres of the
+    other's line, and the gap between them along it is at most ``link_gap_m``.
+    Each group becomes the median line of its segments' points, station by
+    station along its principal axis.
+    """
+    if not segments:
+        return []
+    p0 = np.array([s.p0 for s in segments])
+    p1 = np.array([s.p1 for s in segments])
+    d = p1 - p0
+    length = np.hypot(d[:, 0], d[:, 1]) + 1e-9
+    u = d / length[:, None]
+    lat_tol = max(2.0, 0.05 / gsd_m)
+    gap = settings.link_gap_m / gsd_m
+    cos_tol = math.cos(math.radians(2 * settings.slope_tolerance_deg))
+    import shapely
+
+    lines = shapely.linestrings(np.stack([p0, p1], axis=1))
+    pairs = []
+    n = len(segments)
+    for i in range(n):
+        cosang = np.abs(u @ u[i])
+        cand = np.flatnonzero(cosang >= cos_tol)
+        cand = cand[cand > i]
+        if cand.size == 0:
+            continue
+        # Overlapping or touching pieces of one rail: their closest approach is (nearly) zero.
+        close = shapely.distance(lines[i], lines[cand]) <= lat_tol
+        for j, near in zip(cand, close, strict=True):
+            ok = bool(near)
+            for a, b in ((i, j), (j, i)):  # or one continues the other across a gap
+                if ok:
+                    break
+                for q in (p0[b], p1[b]):
+                    r = q - p0[a]
+                    along = float(r @ u[a])
+                    lat = abs(float(r[0] * u[a, 1] - r[1] * u[a, 0]))
+                    if -gap <= along <= length[a] + gap and lat <= lat_tol + 0.02 * abs(along - np.clip(along, 0, length[a])):
+                        ok = True
+                        break
+            if ok:
+                pairs.append((i, int(j)))
+    step = settings.station_step_m / gsd_m
+    out = []
+    for group in _union_find(n, pairs):
+        pts = []
+        for i in group:
+            k = max(2, int(length[i] / step) + 1)
+            pts.append(p0[i] + np.linspace(0.0, 1.0, k)[:, None] * d[i])
+        allp = np.concatenate(pts)
+        mean = allp.mean(axis=0)
+        _, _, vt = np.linalg.svd(allp - mean, full_matrices=False)
+        axis = vt[0]
+        normal = np.array([-axis[1], axis[0]])
+        along = (allp - mean) @ axis
+        lat = (allp - mean) @ normal
+        lo, hi = float(along.min()), float(along.max())
+        if hi - lo < settings.min_segment_m / gsd_m:
+            continue
+        bins = np.floor((along - lo) / step).astype(int)
+        nb = int(bins.max()) + 1
+        order = np.argsort(bins, kind="stable")
+        counts = np.bincount(bins, minlength=nb)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        stations = []
+        for b in np.flatnonzero(counts):
+            sel = order[starts[b] : starts[b] + counts[b]]
+            stations.append((lo + (b + 0.5) * step, float(np.median(lat[sel]))))
+        st = np.array(stations)
+        out.append(mean + st[:, :1] * axis + st[:, 1:2] * normal)
+    return out
+
+
+# --------------------------------------------------------------------------- sub-pixel profiles
+def resample_polyline(points: FloatArray, step: float) -> FloatArray:
+    """Points every ``step`` along a polyline (its ends included)."""
+    if len(points) < 2:
+        return points.copy()
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(s[-1])
+    if total <= 0:
+        return points[:1].copy()
+    k = max(2, int(round(total / step)) + 1)
+    t = np.linspace(0.0, total, k)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
+
+
+def _tangents(points: FloatArray, half: int = 3) -> FloatArray:
+    n = len(points)
+    if n < 2:
+        return np.tile([1.0, 0.0], (n, 1))
+    i = np.arange(n)
+    a = points[np.clip(i + half, 0, n - 1)] - points[np.clip(i - half, 0, n - 1)]
+    return a / (np.hypot(a[:, 0], a[:, 1])[:, None] + 1e-12)
+
+
+@dataclass
+class _Profiles:
+    centre: FloatArray
+    left: FloatArray
+    right: FloatArray
+    ok: NDArray[np.bool_]
+
+
+def _measure(
+    grey: NDArray[np.float32], valid: NDArray[np.uint8], stations: FloatArray, tangents: FloatArray,
+    t_px: float, search_px: float, min_contrast: float, along_px: float = 1.0,
+) -> _Profiles:
+    """Head edges on cross profiles through ``stations`` (normal to ``tangents``)."""
+    du = 0.25
+    reach = 0.5 * t_px + search_px + 3.5
+    u = np.arange(-reach, reach + 1e-9, du)
+    nrm = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)
+    # Each profile is the mean of parallel profiles spread along the rail over
+    # ``along_px`` (one station step): texture and noise average out, the
+    # straight edge does not.
+    nv = max(1, int(round(along_px)))
+    v = (np.arange(nv) - 0.5 * (nv - 1)).astype(np.float64)
+    n, m = len(stations), len(u)
+    bx = stations[:, 0:1] + u[None, :] * nrm[:, 0:1]
+    by = stations[:, 1:2] + u[None, :] * nrm[:, 1:2]
+    mx = (bx[:, None, :] + v[None, :, None] * tangents[:, None, 0:1]).reshape(n * nv, m).astype(np.float32)
+    my = (by[:, None, :] + v[None, :, None] * tangents[:, None, 1:2]).reshape(n * nv, m).astype(np.float32)
+    prof = cv2.remap(grey, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    prof = prof.reshape(n, nv, m).mean(axis=1)
+    inside = cv2.remap(valid, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ok = inside.reshape(n, nv, m).all(axis=(1, 2))
+    dp = np.gradient(prof, du, axis=1)
+    half = 0.5 * t_px
+    win_l = np.abs(u + half) <= search_px
+    win_r = np.abs(u - half) <= search_px
+    kl = np.argmax(np.where(win_l[None, :], dp, -np.inf), axis=1)
+    kr = np.argmin(np.where(win_r[None, :], dp, np.inf), axis=1)
+    ul, ur = u[kl], u[kr]
+    rows = np.arange(len(stations))
+
+    def band_mean(lo: FloatArray, hi: FloatArray) -> FloatArray:
+        m = (u[None, :] >= lo[:, None]) & (u[None, :] <= hi[:, None])
+        cnt = m.sum(axis=1)
+        return np.where(cnt > 0, (prof * m).sum(axis=1) / np.maximum(cnt, 1), np.nan)
+
+    plateau = band_mean(ul + 1.0, ur - 1.0)
+    plateau = np.where(np.isnan(plateau), prof[rows, (kl + kr) // 2], plateau)
+    bg_l = band_mean(ul - 3.0, ul - 1.5)
+    bg_r = band_mean(ur + 1.5, ur + 3.0)
+
+    def crossing(k0: NDArray[np.intp], level: FloatArray, rising: bool) -> FloatArray:
+        f = prof - level[:, None]
+        a, b = f[:, :-1], f[:, 1:]
+        cond = (a < 0) & (b >= 0) if rising else (a >= 0) & (b < 0)
+        idx = np.arange(a.shape[1])
+        near = np.abs(idx[None, :] - k0[:, None]) * du <= 1.5
+        score = np.where(cond & near, np.abs(idx[None, :] - k0[:, None]), 10**9)
+        k = np.argmin(score, axis=1)
+        found = score[rows, k] < 10**9
+        fa, fb = a[rows, k], b[rows, k]
+        frac = np.where(np.abs(fb - fa) > 1e-6, -fa / np.where(np.abs(fb - fa) > 1e-6, fb - fa, 1.0), 0.5)
+        return np.where(found, u[k] + du * frac, np.nan)
+
+    el = crossing(kl, 0.5 * (plateau + bg_l), True)
+    er = crossing(kr, 0.5 * (plateau + bg_r), False)
+    width = er - el
+    contrast = plateau - np.maximum(bg_l, bg_r)
+    ok &= np.isfinite(el) & np.isfinite(er) & (np.abs(width - t_px) <= max(1.0, 0.15 * t_px))
+    ok &= contrast >= min_contrast
+    el = np.where(ok, el, 0.0)
+    er = np.where(ok, er, 0.0)
+    mid = 0.5 * (el + er)
+    return _Profiles(
+        stations + mid[:, None] * nrm, stations + el[:, None] * nrm, stations + er[:, None] * nrm, ok
+    )
+
+
+def _fill(points: FloatArray, ok: NDArray[np.bool_]) -> FloatArray:
+    """Replace the points where ``ok`` is False by interpolation along the index."""
+    if ok.all() or not ok.any():
+        return points
+    i = np.arange(len(points))
+    return np.stack([np.interp(i, i[ok], points[ok, 0]), np.interp(i, i[ok], points[ok, 1])], axis=1)
+
+
+def _running_mean(a: FloatArray, k: int) -> FloatArray:
+    if k <= 1 or len(a) < 3:
+        return a
+    k = min(k, len(a) if len(a) % 2 else len(a) - 1)
+    pad = k // 2
+    b = np.pad(a, ((pad, pad), (0, 0)), mode="reflect", reflect_type="odd")
+    c = np.cumsum(np.vstack([np.zeros((1, a.shape[1])), b]), axis=0)
+    return (c[k:] - c[:-k]) / k
+
+
+def _local_residuals(points: FloatArray, ok: NDArray[np.bool_], half: int) -> FloatArray:
+    """Distance of each ok point from a quadratic fitted (least squares) to the other ok points within ``half`` stations."""
+    idx = np.flatnonzero(ok)
+    res = np.zeros(len(points))
+    if idx.size < 5:
+        return res
+    p = points[idx]
+    for k in range(idx.size):
+        lo, hi = max(0, k - half), min(idx.size, k + half + 1)
+        nb = np.concatenate([np.arange(lo, k), np.arange(k + 1, hi)])
+        if nb.size < 4:
+            continue
+        q = p[nb]
+        m = q.mean(axis=0)
+        d = q[-1] - q[0]
+        nd = math.hypot(*d)
+        if nd < 1e-9:
+            continue
+        ux, uy = d / nd
+        x = (q[:, 0] - m[0]) * ux + (q[:, 1] - m[1]) * uy
+        y = -(q[:, 0] - m[0]) * uy + (q[:, 1] - m[1]) * ux
+        coef = np.polyfit(x, y, 2 if nb.size >= 6 else 1)
+        x0 = (p[k, 0] - m[0]) * ux + (p[k, 1] - m[1]) * uy
+        y0 = -(p[k, 0] - m[0]) * uy + (p[k, 1] - m[1]) * ux
+        res[idx[k]] = y0 - np.polyval(coef, x0)
+    return res
+
+
+def refine_rail(
+    grey: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    polyline: FloatArray,
+    gsd_m: float,
+    settings: DetectSettings,
+) -> RailPiece | None:
+    """Measure a rail along a predicted centre polyline (pixel coordinates of ``grey``).
+
+    Cross profiles every ``station_step_m``, normal to the rail: first a
+    search of the head edges within a few centimetres of the prediction,
+    then, re-centred, the sub-pixel edges at the 50 % level between head and
+    background on each side.  Stations without a head of the right width and
+    contrast are dropped, and so are those off the running median by more
+    than a pixel.  The rail is then followed beyond both ends for up to
+    ``extend_m`` while the head is found.
+
+    Returns
+    -------
+    RailPiece or None
+        The measured rail (None when fewer than two stations measure).
+    """
+    t_px = settings.rail_head_width_m / gsd_m
+    step = settings.station_step_m / gsd_m
+    vmask = valid.astype(np.uint8)
+    st = resample_polyline(polyline, step)
+    if len(st) < 2:
+        return None
+    search = max(3.0, 0.03 / gsd_m)
+    for _ in range(2):
+        tan = _tangents(st)
+        pr = _measure(grey, vmask, st, tan, t_px, search, settings.min_contrast, step)
+        if pr.ok.sum() < 2:
+            return None
+        st = _fill(pr.centre, pr.ok)
+        search = 1.5
+    tan = _tangents(st)
+    pr = _measure(grey, vmask, st, tan, t_px, search, settings.min_contrast, step)
+    keep = pr.ok.copy()
+    if keep.sum() < 2:
+        return None
+    # Outliers: off a local quadratic through their neighbours (±2 m) by more than a pixel.
+    for _ in range(2):
+        res = _local_residuals(pr.centre, keep, int(round(2.0 / settings.station_step_m)))
+        keep &= np.abs(res) <= max(1.0, 0.004 / gsd_m)
+        if keep.sum() < 2:
+            return None
+    piece = RailPiece(pr.centre[keep], pr.left[keep], pr.right[keep])
+    if settings.extend_m > 0:
+        piece = _extend(grey, vmask, piece, gsd_m, settings, t_px, step)
+    if len(piece) < 2:
+        return None
+    k = int(round(settings.smooth_m / settings.station_step_m))
+    if k > 1:
+        k = k + 1 if k % 2 == 0 else k
+        piece = RailPiece(_running_mean(piece.centre, k), _running_mean(piece.left, k), _running_mean(piece.right, k))
+    return piece
+
+
+def _extend(
+    grey: NDArray[np.float32], vmask: NDArray[np.uint8], piece: RailPiece, gsd_m: float,
+    settings: DetectSettings, t_px: float, step: float,
+) -> RailPiece:
+    """Follow the rail beyond both ends, a few stations at a time, while the head is found.
+
+    Stations where the head does not measure (a sleeper as bright as the
+    rail, a shadow) are skipped; the walk stops after ``max_gap_m`` of them in
+    a row, at the edge of the data, or after ``extend_m``.
+    """
+    batch = 8
+    max_steps = int(settings.extend_m / settings.station_step_m)
+    max_fail = max(1, int(settings.max_gap_m / settings.station_step_m))
+    for end in (1, 0):
+        if end == 0:
+            piece = piece.reversed()
+        walked = 0
+        fails = 0
+        cursor = piece.centre[-1]
+        while walked < max_steps and fails <= max_fail and len(piece) >= 2:
+            tail = piece.centre[-min(len(piece), 12):]
+            d = tail[-1] - tail[0]
+            norm = math.hypot(*d)
+            if norm < 1e-6:
+                break
+            u = d / norm
+            st = cursor + step * np.arange(1, batch + 1)[:, None] * u
+            pr = _measure(grey, vmask, st, np.tile(u, (batch, 1)), t_px, 1.5, settings.min_contrast, step)
+            add = []
+            for k in range(batch):
+                walked += 1
+                if pr.ok[k]:
+                    add.append(k)
+                    fails = 0
+                    cursor = pr.centre[k]
+                else:
+                    fails += 1
+                    cursor = st[k]
+                    if fails > max_fail:
+                        break
+            if add:
+                piece = RailPiece(
+                    np.vstack([piece.centre, pr.centre[add]]), np.vstack([piece.left, pr.left[add]]),
+                    np.vstack([piece.right, pr.right[add]]),
+                )
+        if end == 0:
+            piece = piece.reversed()
+    return piece
+
+
+def straight_piece(segment: Segment, gsd_m: float, settings: DetectSettings) -> RailPiece:
+    """A window segment as a rail piece (the plain chain): head edges at ±t/2 of the Hough line."""
+    step = settings.station_step_m / gsd_m
+    c = resample_polyline(np.array([segment.p0, segment.p1]), step)
+    u = _tangents(c)
+    nrm = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    half = 0.5 * settings.rail_head_width_m / gsd_m
+    return RailPiece(c, c - half * nrm, c + half * nrm)
+
+
+# --------------------------------------------------------------------------- world-level vectors
+def orient_edges(piece: RailPiece) -> RailPiece:
+    """Make ``left``/``right`` really lie left/right of the piece's direction (world axes: x east, y north)."""
+    if len(piece) < 2:
+        return piece
+    i = len(piece) // 2
+    u = _tangents(piece.centre)[i]
+    v = piece.left[i] - piece.centre[i]
+    if u[0] * v[1] - u[1] * v[0] < 0:
+        return RailPiece(piece.centre, piece.right, piece.left)
+    return piece
+
+
+def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiece | None:
+    """``a`` and ``b`` joined into one rail when they are the same rail (overlapping or continuing), else None."""
+    import shapely
+
+    ta, tb = _tangents(a.centre), _tangents(b.centre)
+    if float((b.centre[-1] - b.centre[0]) @ (a.centre[-1] - a.centre[0])) < 0:
+        b = b.reversed()
+        tb = -tb[::-1]
+    line = shapely.linestrings(a.centre)
+    pts = shapely.points(b.centre)
+    proj = np.asarray(shapely.line_locate_point(line, pts))
+    dist = np.asarray(shapely.distance(line, pts))
+    inside = (proj > 1e-6) & (proj < line.length - 1e-6)
+    if inside.any():
+        # Overlapping: the same rail only if b runs on a (within 2 cm) where they overlap.
+        if float(np.median(dist[inside])) > 0.02 or float(np.abs(ta[len(a) // 2] @ tb[len(b) // 2])) < math.cos(math.radians(5)):
+            return None
+    else:
+        # End to end: b starts beyond a's end (or ends before its start), aligned, laterally close.
+        if proj[0] >= line.length - 1e-6:
+            gapv, ua, ub = b.centre[0] - a.centre[-1], ta[-1], tb[0]
+        elif proj[-1] <= 1e-6:
+            gapv, ua, ub = a.centre[0] - b.centre[-1], tb[-1], ta[0]
+        else:
+            return None
+        along = float(gapv @ ua)
+        lat = abs(float(gapv[0] * ua[1] - gapv[1] * ua[0]))
+        if not (0.0 <= along <= settings.link_gap_m and lat <= 0.03 + 0.01 * along and float(ua @ ub) >= math.cos(math.radians(5))):
+            return None
+    before = proj <= 1e-6
+    after = proj >= line.length - 1e-6
+    if before.sum() + after.sum() == 0:
+        return a
+    return RailPiece(
+        np.vstack([b.centre[before], a.centre, b.centre[after]]),
+        np.vstack([b.left[before], a.left, b.left[after]]),
+        np.vstack([b.right[before], a.right, b.right[after]]),
+    )
+
+
+def link_pieces(pieces: list[RailPiece], settings: DetectSettings) -> list[RailPiece]:
+    """Chain the pieces of each rail: overlapping ones (the same rail seen twice) and ones whose ends meet.
+
+    Ends meet when the gap is at most ``link_gap_m``, the directions agree
+    within 5° and the lateral offset is below 3 cm (plus 1 cm per metre of gap).
+    """
+    import shapely
+
+    alive = [p for p in pieces if len(p) >= 2]
+    changed = True
+    while changed:
+        changed = False
+        lines = [shapely.linestrings(p.centre) for p in alive]
+        tree = shapely.STRtree(lines)
+        dead: set[int] = set()
+        out: list[RailPiece] = []
+        for i in range(len(alive)):
+            if i in dead:
+                continue
+            cur = alive[i]
+            for j in tree.query(lines[i], predicate="dwithin", distance=settings.link_gap_m):
+                j = int(j)
+                if j <= i or j in dead:
+                    continue
+                big, small = (cur, alive[j]) if cur.length >= alive[j].length else (alive[j], cur)
+                merged = _try_merge(big, small, settings)
+                if merged is not None:
+                    cur = merged
+                    dead.add(j)
+                    changed = True
+            out.append(cur)
+        alive = out
+    return alive
+
+
+def _separation(a: RailPiece, b: RailPiece) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Distance from each centre point of ``a`` to ``b``'s centre line, and where it falls inside ``b``."""
+    import shapely
+
+    line = shapely.linestrings(b.centre)
+    pts = shapely.points(a.centre)
+    proj = shapely.line_locate_point(line, pts)
+    dist = shapely.distance(line, pts)
+    inside = (proj > 1e-6) & (proj < line.length - 1e-6)
+    return np.asarray(dist), np.asarray(inside)
+
+
+def pair_rails(pieces: list[RailPiece], settings: DetectSettings) -> list[tuple[int, int]]:
+    """Pair rails into tracks: parallel, head centres one gauge plus one head width apart (± ``pair_tolerance_mm``).
+
+    Greedy by overlap length; each rail belongs to one track.
+    """
+    want = settings.gauge_mm / 1000.0 + settings.rail_head_width_m
+    tol = settings.pair_tolerance_mm / 1000.0
+    cands = []
+    for i in range(len(pieces)):
+        for j in range(i + 1, len(pieces)):
+            a, b = pieces[i], pieces[j]
+            if a.length < b.length:
+                a, b = b, a
+            dist, inside = _separation(b, a)
+            good = inside & (np.abs(dist - want) <= tol)
+            overlap = float(good.sum()) * settings.station_step_m
+            if overlap >= settings.min_track_m and good.sum() >= 0.5 * inside.sum():
+                cands.append((overlap, i, j))
+    used: set[int] = set()
+    out = []
+    for _, i, j in sorted(cands, reverse=True):
+        if i in used or j in used:
+            continue
+        used.update((i, j))
+        out.append((i, j))
+    return out
+
+
+def _canonical(a: RailPiece, b: RailPiece) -> tuple[RailPiece, RailPiece]:
+    """Orient a pair the same way (east-going, else north-going) and return ``(left, right)``."""
+    d = a.centre[-1] - a.centre[0]
+    if d[0] < 0 or (abs(d[0]) < 1e-9 and d[1] < 0):
+        a = a.reversed()
+    if float((b.centre[-1] - b.centre[0]) @ (a.centre[-1] - a.centre[0])) < 0:
+        b = b.reversed()
+    i = len(a) // 2
+    u = _tangents(a.centre)[i]
+    j = int(np.argmin(np.hypot(*(b.centre - a.centre[i]).T)))
+    v = b.centre[j] - a.centre[i]
+    return (b, a) if u[0] * v[1] - u[1] * v[0] > 0 else (a, b)
+
+
+def track_geometry(a: RailPiece, b: RailPiece, settings: DetectSettings) -> Track | None:
+    """Centre line and gauge of the track formed by two rails.
+
+    The gauge at each station of the left rail's running edge (its right
+    head edge) is the distance to the nearest point of the right rail's
+    running edge (its left head edge) — perpendicular to the track; the
+    centre line runs through their midpoints.  Every ``gauge_step_m`` along
+    the centre line the gauge is the mean of the stations within half a
+    step.
+    """
+    import shapely
+
+    left, right = _canonical(a, b)
+    inner_l = left.right
+    inner_r = shapely.linestrings(right.left)
+    pts = shapely.points(inner_l)
+    proj = shapely.line_locate_point(inner_r, pts)
+    inside = (proj > 1e-6) & (proj < inner_r.length - 1e-6)
+    if inside.sum() < 2:
+        return None
+    q = shapely.get_coordinates(shapely.line_interpolate_point(inner_r, proj[inside]))
+    p = inner_l[inside]
+    g = np.hypot(*(p - q).T)
+    centre = 0.5 * (p + q)
+    ch = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centre, axis=0).T))])
+    step = settings.gauge_step_m
+    marks = np.arange(0.0, ch[-1] + 1e-9, step)
+    gauge, where, keep = [], [], []
+    for m in marks:
+        sel = np.abs(ch - m) <= 0.5 * step
+        if sel.sum() == 0:
+            continue
+        gauge.append(1000.0 * float(np.mean(g[sel])))
+        where.append((np.interp(m, ch, centre[:, 0]), np.interp(m, ch, centre[:, 1])))
+        keep.append(m)
+    if not keep:
+        return None
+    return Track(left, right, centre, np.array(keep), np.array(gauge), np.array(where).reshape(-1, 2))
+
+
+def tolerance_row(table: list[list[float]], speed_kph: float) -> list[float]:
+    """The tolerance row for a line speed: the first whose ``max_speed_kph`` is not below it (else the last)."""
+    for row in sorted(table, key=lambda r: r[0]):
+        if speed_kph <= row[0]:
+            return list(row)
+    return list(sorted(table, key=lambda r: r[0])[-1])
+
+
+def gauge_status(deviation_mm: FloatArray, row: list[float]) -> NDArray[np.str_]:
+    """``ok`` / ``alert`` / ``intervention`` per deviation from nominal gauge, for a tolerance row."""
+    dev = np.asarray(deviation_mm, float)
+    _, a_lo, a_hi, i_lo, i_hi = row
+    out = np.full(dev.shape, "ok", dtype="<U12")
+    out[(dev < a_lo) | (dev > a_hi)] = "alert"
+    out[(dev < i_lo) | (dev > i_hi)] = "intervention"
+    return out
+
+
+@dataclass
+class Defect:
+    """A stretch of gauge out of tolerance."""
+
+    from_m: float
+    to_m: float
+    max_deviation_mm: float
+    status: str
+    line: FloatArray
+
+
+def defect_stretches(track: Track, deviation_mm: FloatArray, status: NDArray[np.str_], step_m: float) -> list[Defect]:
+    """Consecutive gauge points not ``ok``, as stretches of the centre line (half a step beyond each end)."""
+    import shapely
+    from shapely.ops import substring
+
+    bad = status != "ok"
+    out: list[Defect] = []
+    if not bad.any():
+        return out
+    line = shapely.linestrings(track.centerline)
+    idx = np.flatnonzero(bad)
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    for run in runs:
+        if run.size == 0:
+            continue
+        c0 = float(track.chainage_m[run[0]])
+        c1 = float(track.chainage_m[run[-1]])
+        dev = deviation_mm[run]
+        worst = max(status[run], key=STATUS_ORDER.index)
+        geom = substring(line, max(0.0, c0 - 0.5 * step_m), min(line.length, c1 + 0.5 * step_m))
+        coords = np.asarray(geom.coords) if geom.geom_type == "LineString" else np.array([[*geom.coords[0]]] * 2)
+        if len(coords) < 2:
+            coords = np.vstack([coords, coords])
+        out.append(Defect(c0, c1, float(dev[np.argmax(np.abs(dev))]), str(worst), coords[:, :2]))
+    return out

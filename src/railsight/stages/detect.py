@@ -1,0 +1,558 @@
+"""The ``detect`` stage: rails, centre lines and gauge from the orthophoto (paper section 2.4, and beyond).
+
+Reads ``ortho/ortho.tif`` (or, with ``railsight detect --ortho ANY.tif -o
+OUT_DIR``, any georeferenced orthophoto, a drone's included) and writes into
+``detect/``:
+
+``rails.gpkg`` (CRS of the ortho)
+    ``rails``: LineString per rail head centre line, ``track_id``, ``side``
+    (left/right in the direction of increasing chainage), ``length_m``;
+    ``centerlines``: LineString per track, ``track_id``, ``length_m``;
+    ``gauge``: Point every ``gauge_step_m`` on the centre line, ``track_id``,
+    ``chainage_m``, ``gauge_mm`` (running-edge distance), ``deviation_mm``,
+    ``status`` (ok / alert / intervention for ``project.line_speed_kph``);
+    ``defects``: LineString per stretch out of tolerance, ``track_id``,
+    ``from_m``, ``to_m``, ``max_deviation_mm``, ``status``.
+``quicklook.png``
+    The ortho, decimated, with the rails (left red, right blue), centre lines
+    (yellow) and defects (magenta) drawn.
+``detect.json``
+    Settings used, counts, gauge statistics, timings and warnings.
+
+How: the ortho is processed in blocks (``block_px`` square, plus a halo of
+one Hough window), so memory is bounded whatever its size.  The pixel
+classifier is trained once — on the user's training polygons, or on labels
+bootstrapped from the first blocks where rails pair at gauge distance — and
+applied to every block.  Per block the paper's chain (:mod:`railsight.core.rails`)
+gives rail-head segments; the railsight method (default) runs it on the
+ortho resampled to ``chain_gsd_m`` in short overlapping windows, chains the
+window segments into polylines and measures the heads on full-resolution
+cross profiles (:mod:`railsight.core.track`); ``method: paper`` keeps the
+plain chain: one Hough per block at full resolution, straight lines.  Pieces
+are chained across blocks, paired into tracks by gauge, and gauge is
+classed against the tolerance table.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import DetectSettings, Settings
+from railsight.core import rails as rc
+from railsight.core import track as tc
+from railsight.errors import InputError, ParameterError, ProjectError
+from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
+from railsight.io.geotiff import OrthoReader
+from railsight.io.gpkg import Layer, line_layer, point_layer, read_polygons, write_gpkg
+from railsight.pipeline import NullProgress, Progress, Stage, StageResult
+from railsight.project import Project
+
+log = logging.getLogger(__name__)
+
+__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "run", "write_outputs"]
+
+_TRACK_CLASSES = {"track", "rail", "rails", "1", "true", "yes"}
+_OTHER_CLASSES = {"non-track", "nontrack", "non_track", "other", "background", "0", "false", "no"}
+
+
+@dataclass
+class DetectionResult:
+    """What detection found (world coordinates of the ortho's CRS)."""
+
+    crs: str
+    gsd_m: float
+    tracks: list[tc.Track]
+    unpaired: list[tc.RailPiece]
+    deviation_mm: list[NDArray[np.float64]]
+    status: list[NDArray[np.str_]]
+    defects: list[list[tc.Defect]]
+    warnings: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- training data
+def _training_polygons(path: Path, crs: str) -> tuple[list[Any], list[int]]:
+    """Training polygons in the ortho's CRS with classes 1 (track) / 0 (non-track)."""
+    import shapely
+    from pyproj import CRS, Transformer
+
+    geoms, values, src_crs = read_polygons(path, "class")
+    classes = []
+    for v in values:
+        key = str(v).strip().lower()
+        if key in _TRACK_CLASSES:
+            classes.append(1)
+        elif key in _OTHER_CLASSES:
+            classes.append(0)
+        else:
+            raise InputError(f"{path}: class {v!r} is neither track nor non-track", hint="use class = track / non-track (or 1 / 0)")
+    if not any(c == 1 for c in classes) or not any(c == 0 for c in classes):
+        raise InputError(f"{path}: training needs polygons of both classes, track and non-track")
+    if src_crs is not None and CRS.from_user_input(src_crs) != CRS.from_user_input(crs):
+        tr = Transformer.from_crs(CRS.from_user_input(src_crs), CRS.from_user_input(crs), always_xy=True)
+        geoms = [shapely.transform(g, lambda xy: np.column_stack(tr.transform(xy[:, 0], xy[:, 1]))) for g in geoms]
+    return geoms, classes
+
+
+# --------------------------------------------------------------------------- blocks
+@dataclass
+class _Block:
+    col: int
+    row: int
+    width: int
+    height: int
+    halo: int
+    rgb: NDArray[np.uint8]
+    valid: NDArray[np.bool_]
+    transform: Any  # full-resolution transform of the read window (halo included)
+
+
+def _read_block(reader: OrthoReader, core: tuple[int, int, int, int], halo: int) -> _Block:
+    c, r, w, h = core
+    rgb, valid = reader.read(c - halo, r - halo, w + 2 * halo, h + 2 * halo)
+    t = reader.info.transform
+    from rasterio.transform import Affine
+
+    return _Block(c, r, w, h, halo, rgb, valid, t * Affine.translation(c - halo, r - halo))
+
+
+def _downsample(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    if factor == 1:
+        return rgb, valid
+    h, w = valid.shape
+    size = (max(1, w // factor), max(1, h // factor))
+    small = cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA)
+    ok = cv2.resize(valid[: size[1] * factor, : size[0] * factor].astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA)
+    return small, ok == 255
+
+
+def _chain_inputs(
+    rgb: NDArray[np.uint8], valid: NDArray[np.bool_], model: Any, gsd: float, st: DetectSettings
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], tuple[NDArray[np.float32], NDArray[np.float32]]]:
+    """Classification, grey scale, Canny and dilation of one (chain-resolution) block."""
+    from threadpoolctl import threadpool_limits
+
+    feats = rc.pixel_features(rgb, gsd, st.rail_head_width_m)
+    with threadpool_limits(1):  # small matrices: threads only contend
+        prob = rc.classify(model, feats, valid)
+    edges, dil = rc.edge_image(prob, st.canny_low, st.canny_high, st.dilate_px, st.dilate_iterations)
+    inner = rc._eroded(valid)
+    return edges & inner, dil & inner, rc.gradient(prob)
+
+
+def _train(
+    reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, factor: int,
+    training: tuple[list[Any], list[int]] | None, progress: Progress,
+) -> tuple[Any | None, dict[str, Any]]:
+    """Fit the pixel classifier on polygons or bootstrapped labels from the first blocks."""
+    from threadpoolctl import threadpool_limits
+
+    gsd = reader.info.gsd_m * factor
+    rng = np.random.default_rng(0)
+    xs, ys = [], []
+    used = 0
+    scanned = 0
+    pairs = 0
+    progress.start(None, "training the pixel classifier")
+    for core in blocks:
+        if training is None and (used >= st.bootstrap_blocks or scanned >= 4 * st.bootstrap_blocks + 8):
+            break
+        blk = _read_block(reader, core, 0)
+        rgb, valid = _downsample(blk.rgb, blk.valid, factor)
+        if not valid.any():
+            continue
+        scanned += 1
+        if training is not None:
+            from rasterio.transform import Affine
+
+            labels = rc.rasterize_training(training[0], training[1], blk.transform * Affine.scale(factor), valid.shape)
+            labels[~valid] = -1
+            found = int((labels == 1).sum())
+        else:
+            labels, found = rc.bootstrap_labels(rgb, valid, gsd, st)
+            pairs += found
+        if not (labels == 1).any() or not (labels == 0).any():
+            continue
+        feats = rc.pixel_features(rgb, gsd, st.rail_head_width_m)
+        x, y = rc.sample_labels(feats, labels, st.training_samples, rng)
+        xs.append(x)
+        ys.append(y)
+        used += 1
+        progress.advance()
+    info = {"training": "polygons" if training is not None else "bootstrap", "training_blocks": used, "bootstrap_pairs": pairs}
+    if not xs:
+        return None, info
+    x = np.concatenate(xs)
+    y = np.concatenate(ys)
+    if len(y) > st.training_samples:
+        take = rng.choice(len(y), st.training_samples, replace=False)
+        x, y = x[take], y[take]
+    if len(np.unique(y)) < 2:
+        return None, info
+    with threadpool_limits(1):
+        model = rc.train_classifier(x, y, st.classifier)
+    info["training_pixels"] = int(len(y))
+    info["training_track_share"] = float(np.mean(y == 1))
+    return model, info
+
+
+def _to_world(transform: Any, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Pixel ``(x, y)`` (centre of pixel (0, 0) at 0, 0) to world coordinates."""
+    a, b, c, d, e, f = transform.a, transform.b, transform.c, transform.d, transform.e, transform.f
+    x = xy[:, 0] + 0.5
+    y = xy[:, 1] + 0.5
+    return np.stack([a * x + b * y + c, d * x + e * y + f], axis=1)
+
+
+def _clip_to_core(piece: tc.RailPiece, blk: _Block) -> list[tc.RailPiece]:
+    h = blk.halo
+    x, y = piece.centre[:, 0], piece.centre[:, 1]
+    inside = (x >= h - 0.5) & (x < h + blk.width - 0.5) & (y >= h - 0.5) & (y < h + blk.height - 0.5)
+    out = []
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return out
+    for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+        if run.size >= 2:
+            out.append(tc.RailPiece(piece.centre[run], piece.left[run], piece.right[run]))
+    return out
+
+
+def _block_pieces(
+    blk: _Block, model: Any, gsd_full: float, factor: int, st: DetectSettings
+) -> list[tc.RailPiece]:
+    """Rail pieces (world coordinates) whose stations lie in the block's core."""
+    rgb, valid = _downsample(blk.rgb, blk.valid, factor)
+    if not valid.any():
+        return []
+    gsd = gsd_full * factor
+    edges, dil, grad = _chain_inputs(rgb, valid, model, gsd, st)
+    if st.method == "paper":
+        side = max(valid.shape) * gsd
+        segs = rc.all_window_segments(dil, edges, grad, gsd, st, side, 0.0, oriented=False)
+    else:
+        segs = rc.all_window_segments(dil, edges, grad, gsd, st, st.window_m, st.window_overlap)
+    # Chain-resolution pixels to full-resolution pixels.
+    segs = [
+        rc.Segment(
+            ((s.p0[0] + 0.5) * factor - 0.5, (s.p0[1] + 0.5) * factor - 0.5),
+            ((s.p1[0] + 0.5) * factor - 0.5, (s.p1[1] + 0.5) * factor - 0.5),
+            s.votes, s.rho * factor, s.theta,
+        )
+        for s in segs
+    ]
+    pieces: list[tc.RailPiece] = []
+    if st.method == "paper" or not st.subpixel:
+        if st.method == "paper":
+            pieces = [tc.straight_piece(s, gsd_full, st) for s in segs]
+        else:
+            for line in tc.chain_segments(segs, gsd_full, st):
+                pieces.append(tc.straight_piece(rc.Segment(tuple(line[0]), tuple(line[-1]), 0, 0.0, 0.0), gsd_full, st))
+    else:
+        grey = cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6)
+        for line in tc.chain_segments(segs, gsd_full, st):
+            piece = tc.refine_rail(grey, blk.valid, line, gsd_full, st)
+            if piece is not None:
+                pieces.append(piece)
+    out = []
+    for p in pieces:
+        for q in _clip_to_core(p, blk):
+            world = tc.RailPiece(_to_world(blk.transform, q.centre), _to_world(blk.transform, q.left), _to_world(blk.transform, q.right))
+            out.append(tc.orient_edges(world))
+    return out
+
+
+# --------------------------------------------------------------------------- detection
+def detect_rails(
+    reader: OrthoReader,
+    settings: DetectSettings,
+    line_speed_kph: float,
+    training: Path | None = None,
+    progress: Progress | None = None,
+) -> DetectionResult:
+    """Detect rails, tracks, gauge and defects in an open orthophoto.
+
+    Parameters
+    ----------
+    reader
+        The orthophoto.
+    settings
+        The ``detect`` section.
+    line_speed_kph
+        Line speed, selecting the tolerance row.
+    training
+        Training polygons (GeoPackage/GeoJSON with a ``class`` field), or None to bootstrap.
+    progress
+        Progress sink.
+
+    Raises
+    ------
+    InputError
+        An ortho too coarse for rail heads, or bad training polygons.
+    """
+    progress = progress or NullProgress()
+    st = settings
+    info = reader.info
+    if info.gsd_m > st.max_gsd_m:
+        raise InputError(
+            f"{info.path}: ground sample distance {info.gsd_m * 100:.1f} cm is too coarse for rail heads "
+            f"(detect.max_gsd_m = {st.max_gsd_m * 100:.1f} cm)",
+            hint="use an ortho of 3 cm or finer",
+        )
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    factor = 1 if st.method == "paper" else max(1, int(math.floor(st.chain_gsd_m / info.gsd_m + 1e-6)))
+    halo = 0 if st.method == "paper" else int(math.ceil((st.window_m + 0.5) / info.gsd_m / factor)) * factor
+    block = max(256, (st.block_px // factor) * factor)
+    cores = [b for b in reader.blocks(block, halo) if reader.block_has_data(*b)]
+    polys = _training_polygons(training, info.crs) if training is not None else None
+    model, train_info = _train(reader, cores, st, factor, polys, progress)
+    timings["train_s"] = time.perf_counter() - t0
+    warnings: list[str] = []
+    pieces: list[tc.RailPiece] = []
+    if model is None:
+        what = "the training polygons hold no labelled pixels" if polys is not None else "no rail pairs at gauge distance were found"
+        warnings.append(f"{info.path.name}: no track found ({what})")
+    else:
+        progress.start(len(cores), "finding rails")
+        t1 = time.perf_counter()
+        for core in cores:
+            blk = _read_block(reader, core, halo)
+            pieces += _block_pieces(blk, model, info.gsd_m, factor, st)
+            progress.advance()
+        timings["blocks_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    if st.method != "paper":
+        pieces = tc.link_pieces(pieces, st)
+    pairs = tc.pair_rails(pieces, st)
+    tracks: list[tc.Track] = []
+    used: set[int] = set()
+    for i, j in pairs:
+        trk = tc.track_geometry(pieces[i], pieces[j], st)
+        if trk is not None and trk.chainage_m[-1] - trk.chainage_m[0] >= st.min_track_m - st.gauge_step_m:
+            tracks.append(trk)
+            used.update((i, j))
+    unpaired = [p for k, p in enumerate(pieces) if k not in used]
+    row = tc.tolerance_row(st.tolerances, line_speed_kph)
+    devs, stats, defects = [], [], []
+    for trk in tracks:
+        dev = trk.gauge_mm - st.gauge_mm
+        status = tc.gauge_status(dev, row)
+        devs.append(dev)
+        stats.append(status)
+        defects.append(tc.defect_stretches(trk, dev, status, st.gauge_step_m))
+    timings["tracks_s"] = time.perf_counter() - t2
+    timings["total_s"] = time.perf_counter() - t0
+    if model is not None and not tracks:
+        warnings.append(f"{info.path.name}: no track found (no two rails pair at gauge distance)")
+    n_def = sum(len(d) for d in defects)
+    if n_def:
+        warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
+    extra = dict(train_info)
+    extra.update({"blocks": len(cores), "chain_factor": factor, "tolerance_row": row, "rail_pieces": len(pieces)})
+    return DetectionResult(info.crs, info.gsd_m, tracks, unpaired, devs, stats, defects, warnings, timings, extra)
+
+
+# --------------------------------------------------------------------------- outputs
+def _layers(res: DetectionResult) -> list[Layer]:
+    rails, r_id, r_side, r_len = [], [], [], []
+    cls, c_id, c_len = [], [], []
+    ge, gn, g_id, g_ch, g_mm, g_dev, g_st = [], [], [], [], [], [], []
+    dl, d_id, d_from, d_to, d_max, d_st = [], [], [], [], [], []
+    for k, trk in enumerate(res.tracks):
+        for side, piece in (("left", trk.left), ("right", trk.right)):
+            rails.append(piece.centre)
+            r_id.append(k)
+            r_side.append(side)
+            r_len.append(round(piece.length, 3))
+        cls.append(trk.centerline)
+        c_id.append(k)
+        c_len.append(round(float(np.sum(np.hypot(*np.diff(trk.centerline, axis=0).T))), 3))
+        ge += list(trk.points[:, 0])
+        gn += list(trk.points[:, 1])
+        g_id += [k] * len(trk.chainage_m)
+        g_ch += list(np.round(trk.chainage_m, 3))
+        g_mm += list(np.round(trk.gauge_mm, 2))
+        g_dev += list(np.round(res.deviation_mm[k], 2))
+        g_st += list(res.status[k])
+        for d in res.defects[k]:
+            dl.append(d.line)
+            d_id.append(k)
+            d_from.append(round(d.from_m, 3))
+            d_to.append(round(d.to_m, 3))
+            d_max.append(round(d.max_deviation_mm, 2))
+            d_st.append(d.status)
+
+    def lines(name: str, geoms: list[NDArray[np.float64]], attrs: dict[str, Any]) -> Layer:
+        typed = {k: np.asarray(v, dtype=object if k in ("side", "status") else (np.int64 if k == "track_id" else np.float64)) for k, v in attrs.items()}
+        layer = line_layer(name, geoms, typed)
+        layer.geometry_type = "LineString"
+        return layer
+
+    gauge = point_layer(
+        "gauge", np.asarray(ge, float), np.asarray(gn, float),
+        attributes={
+            "track_id": np.asarray(g_id, np.int64), "chainage_m": np.asarray(g_ch, float), "gauge_mm": np.asarray(g_mm, float),
+            "deviation_mm": np.asarray(g_dev, float), "status": np.asarray(g_st, dtype=object),
+        },
+    )
+    gauge.geometry_type = "Point"
+    return [
+        lines("rails", rails, {"track_id": r_id, "side": r_side, "length_m": r_len}),
+        lines("centerlines", cls, {"track_id": c_id, "length_m": c_len}),
+        gauge,
+        lines("defects", dl, {"track_id": d_id, "from_m": d_from, "to_m": d_to, "max_deviation_mm": d_max, "status": d_st}),
+    ]
+
+
+def quicklook(reader: OrthoReader, res: DetectionResult, max_side: int = 1600) -> bytes:
+    """PNG bytes of the decimated ortho with rails (left red, right blue), centre lines and defects drawn."""
+    rgb, valid, scale = reader.read_overview(max_side)
+    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    img[~valid] = (40, 40, 40)
+    inv = ~reader.info.transform
+
+    def px(xy: NDArray[np.float64]) -> NDArray[np.int32]:
+        cols, rows = inv * (xy[:, 0], xy[:, 1])
+        return (np.stack([np.asarray(cols) / scale, np.asarray(rows) / scale], axis=1) * 16).round().astype(np.int32)
+
+    thick = max(1, int(round(min(img.shape[:2]) / 400)))
+    for k, trk in enumerate(res.tracks):
+        for piece, colour in ((trk.left, (40, 40, 235)), (trk.right, (235, 90, 40))):
+            cv2.polylines(img, [px(piece.centre)], False, colour, thick, cv2.LINE_AA, shift=4)
+        cv2.polylines(img, [px(trk.centerline)], False, (40, 220, 240), max(1, thick // 2), cv2.LINE_AA, shift=4)
+        for d in res.defects[k]:
+            cv2.polylines(img, [px(d.line)], False, (220, 40, 220), 3 * thick, cv2.LINE_AA, shift=4)
+    ok, data = cv2.imencode(".png", img)
+    if not ok:  # pragma: no cover - OpenCV always encodes PNG
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+def _summary(res: DetectionResult, settings: DetectSettings, line_speed_kph: float, source: Path) -> dict[str, Any]:
+    gauges = np.concatenate(res.deviation_mm) if res.deviation_mm else np.zeros(0)
+    return {
+        "ortho": str(source),
+        "crs": res.crs,
+        "gsd_m": res.gsd_m,
+        "method": settings.method,
+        "line_speed_kph": line_speed_kph,
+        "tracks": len(res.tracks),
+        "track_length_m": round(float(sum(float(t.chainage_m[-1] - t.chainage_m[0]) for t in res.tracks)), 3),
+        "unpaired_rails": len(res.unpaired),
+        "gauge_points": int(gauges.size),
+        "gauge_deviation_mean_mm": round(float(gauges.mean()), 2) if gauges.size else None,
+        "gauge_deviation_max_abs_mm": round(float(np.abs(gauges).max()), 2) if gauges.size else None,
+        "defects": sum(len(d) for d in res.defects),
+        "timings_s": {k: round(v, 3) for k, v in res.timings.items()},
+        "warnings": res.warnings,
+        "details": res.info,
+        "settings": settings.model_dump(mode="json"),
+    }
+
+
+def write_outputs(out_dir: Path, reader: OrthoReader, res: DetectionResult, settings: DetectSettings, line_speed_kph: float) -> list[Path]:
+    """Write rails.gpkg, quicklook.png and detect.json into ``out_dir`` (each atomically)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gpkg = write_gpkg(out_dir / "rails.gpkg", _layers(res), res.crs)
+    png = write_bytes_atomic(out_dir / "quicklook.png", quicklook(reader, res))
+    js = write_json_atomic(out_dir / "detect.json", _summary(res, settings, line_speed_kph, reader.path))
+    return [gpkg, png, js]
+
+
+def detect_file(
+    ortho: Path,
+    out_dir: Path,
+    settings: Settings | None = None,
+    *,
+    overwrite: bool = False,
+    reproject: str | None = None,
+    training: Path | None = None,
+    progress: Progress | None = None,
+) -> StageResult:
+    """``railsight detect --ortho ANY.tif -o OUT_DIR``: detection on any georeferenced orthophoto.
+
+    Raises
+    ------
+    ParameterError
+        ``out_dir`` exists and is not empty (without ``overwrite``).
+    InputError
+        A bad ortho (no CRS, degrees without ``reproject``, too coarse).
+    """
+    settings = settings or Settings()
+    st = settings.detect
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
+        raise ParameterError(f"{out_dir}: exists and is not empty", hint="use --overwrite, or name another folder")
+    if training is None and st.training is not None:
+        training = Path(st.training)
+    with OrthoReader(ortho, reproject_to=reproject or st.reproject_crs) as reader:
+        res = detect_rails(reader, st, settings.project.line_speed_kph, training, progress)
+        if out_dir.is_dir() and overwrite:
+            outputs = write_outputs(out_dir, reader, res, st, settings.project.line_speed_kph)
+        else:
+            with atomic_dir(out_dir) as tmp:
+                write_outputs(tmp, reader, res, st, settings.project.line_speed_kph)
+            outputs = [out_dir / "rails.gpkg", out_dir / "quicklook.png", out_dir / "detect.json"]
+    for w in res.warnings:
+        log.warning("%s", w)
+    return StageResult(outputs, list(res.warnings), _brief(res))
+
+
+def _brief(res: DetectionResult) -> dict[str, Any]:
+    return {
+        "tracks": len(res.tracks),
+        "track_length_m": round(float(sum(float(t.chainage_m[-1] - t.chainage_m[0]) for t in res.tracks)), 2),
+        "defects": sum(len(d) for d in res.defects),
+        "seconds": round(res.timings.get("total_s", 0.0), 2),
+    }
+
+
+# --------------------------------------------------------------------------- the stage
+def _ortho_path(project: Project) -> Path:
+    return project.stage_dir("ortho") / "ortho.tif"
+
+
+def _training_path(project: Project, settings: Settings) -> Path | None:
+    return project.resolve(settings.detect.training) if settings.detect.training else None
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    # ortho/ortho.tif is fingerprinted through STAGE.after; the training polygons are external.
+    path = _training_path(project, settings)
+    return [path] if path is not None else []
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Detect rails and gauge on the project's orthophoto into ``detect/``."""
+    ortho = _ortho_path(project)
+    if not ortho.is_file():
+        raise ProjectError(f"{ortho}: no orthophoto", hint=f"run 'railsight run {project.root} --until ortho' first")
+    st = settings.detect
+    out_dir = project.stage_dir(STAGE.folder)
+    speed = settings.project.line_speed_kph
+    with OrthoReader(ortho, reproject_to=st.reproject_crs) as reader:
+        res = detect_rails(reader, st, speed, _training_path(project, settings), progress)
+        outputs = write_outputs(out_dir, reader, res, st, speed)
+    return StageResult(outputs, list(res.warnings), _brief(res))
+
+
+STAGE = Stage(
+    name="detect",
+    folder="detect",
+    section="detect",
+    after=("ortho",),
+    reads=("ortho/ortho.tif",),
+    inputs=_inputs,
+    run=run,
+)

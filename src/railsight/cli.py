@@ -233,6 +233,64 @@ def keyframes(
     _print_reports([report])
 
 
+@app.command()
+def detect(
+    project: Annotated[Optional[Path], typer.Argument(help="Project folder (uses its ortho/ortho.tif); omit with --ortho.")] = None,
+    ortho: Annotated[Optional[Path], typer.Option("--ortho", help="Any georeferenced orthophoto (GeoTIFF) instead of a project's.")] = None,
+    output: Annotated[Optional[Path], typer.Option("-o", "--output", help="With --ortho: folder for rails.gpkg, quicklook.png, detect.json.")] = None,
+    method: Annotated[Optional[str], typer.Option(help="railsight (default) or paper (the plain chain); overrides detect.method.")] = None,
+    training: Annotated[Optional[Path], typer.Option(help="Training polygons (GeoPackage/GeoJSON, 'class' = track / non-track).")] = None,
+    reproject: Annotated[Optional[str], typer.Option(help="Read an ortho in degrees reprojected to this projected CRS (EPSG:XXXX).")] = None,
+    line_speed_kph: Annotated[Optional[float], typer.Option("--line-speed-kph", help="With --ortho: line speed for the gauge tolerance class (default 100).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="With --ortho: write into a non-empty output folder.")] = False,
+    force: Annotated[bool, typer.Option(help="In a project: rerun even if up to date.")] = False,
+) -> None:
+    """Find rails, centre lines and gauge (with tolerance classes) in an orthophoto: rails.gpkg and a quick-look PNG."""
+    from railsight.config import Settings, settings_from_mapping, validate_crs
+
+    if reproject is not None:
+        reproject = validate_crs(reproject)
+    overrides: dict[str, object] = {}
+    if method is not None:
+        if method not in ("railsight", "paper"):
+            raise ParameterError(f"--method {method!r}: must be railsight or paper")
+        overrides["method"] = method
+    if reproject is not None:
+        overrides["reproject_crs"] = reproject
+    if ortho is not None:
+        if project is not None:
+            raise ParameterError("give a PROJECT or --ortho, not both", hint="see 'railsight detect --help'")
+        if output is None:
+            raise ParameterError("--ortho needs -o OUT_DIR", hint="e.g. railsight detect --ortho ortho.tif -o rails/")
+        from railsight.stages.detect import detect_file
+
+        data: dict[str, object] = {"detect": overrides}
+        if line_speed_kph is not None:
+            data["project"] = {"line_speed_kph": line_speed_kph}
+        settings = settings_from_mapping(data, source="the command line") if data else Settings()
+        with _progress_bar() as bar:
+            result = detect_file(ortho, output, settings, overwrite=overwrite, training=training, progress=RichStageProgress(bar, "detect"))
+        for w in result.warnings:
+            console.print(f"[yellow]warning:[/yellow] {w}", highlight=False)
+        out.print(f"rails written to [bold]{output}[/bold]: {result.summary}")
+        return
+    if project is None:
+        raise ParameterError("give a PROJECT folder or --ortho ORTHO.tif -o OUT_DIR", hint="see 'railsight detect --help'")
+    from railsight.pipeline import run_stage
+    from railsight.project import open_project
+    from railsight.stages.detect import STAGE as DETECT
+
+    proj = open_project(project)
+    settings = proj.settings()
+    if training is not None:
+        overrides["training"] = str(training.resolve())
+    if overrides:
+        settings = settings.model_copy(update={"detect": settings.detect.model_copy(update=overrides)})
+    with _progress_bar() as bar:
+        report = run_stage(DETECT, proj, settings, RichStageProgress(bar, "detect"), force=force)
+    _print_reports([report])
+
+
 def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
     from railsight.pipeline import run_stage, stage_by_name
     from railsight.project import open_project

@@ -419,13 +419,22 @@ def thickness_constraint(
     d = normal_distance(rho, theta, ex, ey)
     across = np.abs(gcos) >= 0.8
     near = (np.abs(d) <= tolerance_px) & across
+    # Position along the line, in 2 px bins: a partner must sit beside the edge, not elsewhere on the line.
+    along = np.floor((-math.sin(theta) * ex + math.cos(theta) * ey) / 2.0).astype(np.int64)
     best: tuple[int, NDArray[np.bool_], NDArray[np.bool_]] = (0, near, np.zeros_like(near))
     best_score = 0
     for side in (1, -1):
         on_line = near & (side * gcos > 0)
         partner = (np.abs(d - side * t_px) <= tolerance_px) & across & (side * gcos < 0)
+        if not on_line.any() or not partner.any():
+            continue
+        pb = np.unique(along[partner])
+        lb = np.unique(along[on_line])
+        on_line &= np.isin(along, pb) | np.isin(along, pb - 1) | np.isin(along, pb + 1)
+        partner &= np.isin(along, lb) | np.isin(along, lb - 1) | np.isin(along, lb + 1)
+        n_all = int((near & (side * gcos > 0)).sum())
         n0, n1 = int(on_line.sum()), int(partner.sum())
-        if n0 < min_support or n1 < min_ratio * n0:
+        if n0 < min_support or n0 < min_ratio * n_all:
             continue
         score = min(n0, n1)
         if score > best_score:
@@ -602,10 +611,12 @@ def window_segments(
             if settings.dilate_iterations > 0:
                 img = cv2.dilate(img, kernel, iterations=settings.dilate_iterations)
             lines = hough_lines(
-                img > 0, settings.hough_theta_deg, threshold, settings.hough_max_lines, th, settings.slope_tolerance_deg
+                img > 0, settings.hough_theta_deg, threshold, settings.hough_max_lines, th, 2 * settings.slope_tolerance_deg
             )
             if len(lines):
-                candidates.append((th, lines[slope_constraint(lines, th, settings.slope_tolerance_deg)]))
+                # The histogram peak is coarse: the strongest line gives the track direction.
+                dom = float(lines[0, 1])
+                candidates.append((dom, lines[slope_constraint(lines, dom, settings.slope_tolerance_deg)]))
     else:
         lines = hough_lines(dilated, settings.hough_theta_deg, threshold, settings.hough_max_lines)
         if len(lines) == 0:
@@ -633,12 +644,23 @@ def window_segments(
         qy, qx = np.nonzero(pts)
         qx = qx.astype(np.float64)
         qy = qy.astype(np.float64)
+        kept: list[Segment] = []
         for rho, theta in finals:
             for p0, p1, n in line_extents(
                 rho, theta, qx, qy, 1.5, settings.max_gap_m / gsd_m, settings.min_segment_m / gsd_m
             ):
-                rho_img = rho + ox * math.cos(theta) + oy * math.sin(theta)
-                out.append(Segment((p0[0] + ox, p0[1] + oy), (p1[0] + ox, p1[1] + oy), n, rho_img, theta))
+                mid = (0.5 * (p0[0] + p1[0]), 0.5 * (p0[1] + p1[1]))
+                # A weaker line through the same head (a slightly different angle) is a duplicate.
+                if any(
+                    float(_angle_diff(theta, k.theta)) < math.radians(3.0)
+                    and abs(float(normal_distance(k.rho, k.theta, np.array([mid[0]]), np.array([mid[1]]))[0])) < t_px
+                    for k in kept
+                ):
+                    continue
+                kept.append(Segment(p0, p1, n, rho, theta))
+        for k in kept:
+            rho_img = k.rho + ox * math.cos(k.theta) + oy * math.sin(k.theta)
+            out.append(Segment((k.p0[0] + ox, k.p0[1] + oy), (k.p1[0] + ox, k.p1[1] + oy), k.votes, rho_img, k.theta))
     return out
 
 

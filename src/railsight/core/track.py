@@ -236,9 +236,12 @@ def _measure(
     mx = (bx[:, None, :] + v[None, :, None] * tangents[:, None, 0:1]).reshape(n * nv, m).astype(np.float32)
     my = (by[:, None, :] + v[None, :, None] * tangents[:, None, 1:2]).reshape(n * nv, m).astype(np.float32)
     prof = cv2.remap(grey, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    prof = prof.reshape(n, nv, m).mean(axis=1)
     inside = cv2.remap(valid, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    ok = inside.reshape(n, nv, m).all(axis=(1, 2))
+    inside = inside.reshape(n, nv, m).astype(np.float32)
+    cnt = inside.sum(axis=1)
+    # Average only the samples with data, so stations up to the edge of the ortho still measure.
+    prof = (prof.reshape(n, nv, m) * inside).sum(axis=1) / np.maximum(cnt, 1.0)
+    ok = (cnt >= max(1.0, nv / 3.0)).all(axis=1)
     dp = np.gradient(prof, du, axis=1)
     half = 0.5 * t_px
     win_l = np.abs(u + half) <= search_px
@@ -273,6 +276,11 @@ def _measure(
 
     el = crossing(kl, 0.5 * (plateau + bg_l), True)
     er = crossing(kr, 0.5 * (plateau + bg_r), False)
+    good = np.isfinite(el) & np.isfinite(er)
+    if good.any():
+        # A narrow, blurred head never reaches its plateau: fit a blurred box instead.
+        fit = _fit_box(u, prof[good], el[good], er[good], bg_l[good], bg_r[good], plateau[good])
+        el[good], er[good] = fit
     width = er - el
     contrast = plateau - np.maximum(bg_l, bg_r)
     ok &= np.isfinite(el) & np.isfinite(er) & (np.abs(width - t_px) <= max(1.0, 0.15 * t_px))
@@ -283,6 +291,60 @@ def _measure(
     return _Profiles(
         stations + mid[:, None] * nrm, stations + el[:, None] * nrm, stations + er[:, None] * nrm, ok
     )
+
+
+def _fit_box(
+    u: FloatArray, prof: FloatArray, e1: FloatArray, e2: FloatArray, bl: FloatArray, br: FloatArray, a: FloatArray,
+    iterations: int = 6,
+) -> tuple[FloatArray, FloatArray]:
+    """Sub-pixel head edges by least squares of a blurred box on each profile (batched Gauss-Newton).
+
+    ``p(u) = bl + (a - bl) Φ((u - e1)/σ) + (br - a) Φ((u - e2)/σ)``: background
+    levels left and right, head level ``a``, edges ``e1 < e2`` and one blur
+    ``σ``; fitted over the head and 3 px either side.  The start values are
+    the 50 % crossings; a fit that does not settle keeps them.
+    """
+    from scipy.special import ndtr
+
+    n = prof.shape[0]
+    theta = np.stack([bl, br, a, e1, e2, np.full(n, 0.8)], axis=1)
+    theta[:, 0] = np.where(np.isfinite(bl), bl, a)
+    theta[:, 1] = np.where(np.isfinite(br), br, a)
+    w = ((u[None, :] >= (e1 - 3.0)[:, None]) & (u[None, :] <= (e2 + 3.0)[:, None])).astype(np.float64)
+    uu = u[None, :]
+    start = theta.copy()
+    for _ in range(iterations):
+        b_l, b_r, hd, c1, c2, sg = (theta[:, k : k + 1] for k in range(6))
+        sg = np.clip(sg, 0.2, 4.0)
+        z1, z2 = (uu - c1) / sg, (uu - c2) / sg
+        s1, s2 = ndtr(z1), ndtr(z2)
+        f1 = np.exp(-0.5 * z1 * z1) / math.sqrt(2 * math.pi)
+        f2 = np.exp(-0.5 * z2 * z2) / math.sqrt(2 * math.pi)
+        model = b_l + (hd - b_l) * s1 + (b_r - hd) * s2
+        r = (prof - model) * w
+        jac = np.stack(
+            [
+                1.0 - s1, s2, s1 - s2,
+                -(hd - b_l) * f1 / sg, -(b_r - hd) * f2 / sg,
+                -((hd - b_l) * f1 * z1 + (b_r - hd) * f2 * z2) / sg,
+            ],
+            axis=2,
+        ) * w[:, :, None]
+        jtj = np.einsum("nmi,nmj->nij", jac, jac) + 1e-6 * np.eye(6)[None]
+        jtr = np.einsum("nmi,nm->ni", jac, r)
+        try:
+            delta = np.linalg.solve(jtj, jtr[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            break
+        delta[:, 3:5] = np.clip(delta[:, 3:5], -1.0, 1.0)
+        delta[:, 5] = np.clip(delta[:, 5], -0.3, 0.3)
+        theta = theta + delta
+    settled = (
+        np.all(np.isfinite(theta), axis=1)
+        & (np.abs(theta[:, 3] - start[:, 3]) <= 1.5) & (np.abs(theta[:, 4] - start[:, 4]) <= 1.5)
+        & (theta[:, 2] > np.maximum(theta[:, 0], theta[:, 1])) & (theta[:, 5] > 0.15) & (theta[:, 5] < 4.0)
+    )
+    return np.where(settled, theta[:, 3], e1), np.where(settled, theta[:, 4], e2)
 
 
 def _fill(points: FloatArray, ok: NDArray[np.bool_]) -> FloatArray:

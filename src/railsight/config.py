@@ -241,7 +241,9 @@ class DetectSettings(_Section):
         0.02, gt=0, le=0.05, description="railsight method: classification and Hough run on the ortho resampled to this GSD when finer (speed); edges are measured at full resolution"
     )
     window_m: float = Field(4.0, ge=1.0, le=50.0, description="side of the Hough windows along the track (m); the paper method uses whole tiles")
-    window_overlap: float = Field(0.5, ge=0, lt=0.9, description="overlap of neighbouring Hough windows (fraction)")
+    window_overlap: float = Field(
+        0.0, ge=0, lt=0.9, description="overlap of neighbouring Hough windows (fraction); rails are followed across window borders anyway"
+    )
     hough_theta_deg: float = Field(0.25, gt=0, le=2, description="angle step of the Hough accumulator (degrees)")
     hough_votes: float = Field(0.3, gt=0, le=1, description="Hough threshold as a fraction of the window side (votes per pixel of length)")
     hough_max_lines: int = Field(60, ge=2, description="most Hough lines examined per window")
@@ -265,7 +267,8 @@ class DetectSettings(_Section):
         default_factory=lambda: [list(r) for r in DEFAULT_GAUGE_TOLERANCES],
         description="gauge tolerance table rows [max_speed_kph, alert_low_mm, alert_high_mm, intervention_low_mm, intervention_high_mm]; the row for project.line_speed_kph applies",
     )
-    block_px: int = Field(2048, ge=256, le=8192, description="the ortho is processed in blocks of this many pixels square (memory)")
+    block_px: int = Field(4096, ge=256, le=8192, description="the ortho is processed in blocks of this many pixels square (memory)")
+    workers: int = Field(0, ge=0, le=64, description="processes working on blocks in parallel; 0: one per CPU core (at most 4); 1: none")
     max_gsd_m: float = Field(0.03, gt=0, description="refuse orthos coarser than this (m/px): a rail head must span 2 px or more")
     reproject_crs: str | None = Field(None, description="read an ortho in a geographic or non-metric CRS reprojected to this projected CRS (EPSG:XXXX); null: refuse it")
 

@@ -419,20 +419,29 @@ def thickness_constraint(
     d = normal_distance(rho, theta, ex, ey)
     across = np.abs(gcos) >= 0.8
     near = (np.abs(d) <= tolerance_px) & across
+    best: tuple[int, NDArray[np.bool_], NDArray[np.bool_]] = (0, near, np.zeros_like(near))
+    if not near.any():
+        return best
     # Position along the line, in 2 px bins: a partner must sit beside the edge, not elsewhere on the line.
     along = np.floor((-math.sin(theta) * ex + math.cos(theta) * ey) / 2.0).astype(np.int64)
-    best: tuple[int, NDArray[np.bool_], NDArray[np.bool_]] = (0, near, np.zeros_like(near))
+    along -= along.min() - 1
+    nbins = int(along.max()) + 2
+
+    def beside(sel: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        have = np.zeros(nbins + 1, bool)
+        have[along[sel]] = True
+        have[1:-1] = have[1:-1] | have[:-2] | have[2:]
+        return have[along]
+
     best_score = 0
     for side in (1, -1):
         on_line = near & (side * gcos > 0)
         partner = (np.abs(d - side * t_px) <= tolerance_px) & across & (side * gcos < 0)
-        if not on_line.any() or not partner.any():
+        n_all = int(on_line.sum())
+        if n_all < min_support or not partner.any():
             continue
-        pb = np.unique(along[partner])
-        lb = np.unique(along[on_line])
-        on_line &= np.isin(along, pb) | np.isin(along, pb - 1) | np.isin(along, pb + 1)
-        partner &= np.isin(along, lb) | np.isin(along, lb - 1) | np.isin(along, lb + 1)
-        n_all = int((near & (side * gcos > 0)).sum())
+        on_line &= beside(partner)
+        partner &= beside(on_line)
         n0, n1 = int(on_line.sum()), int(partner.sum())
         if n0 < min_support or n0 < min_ratio * n_all:
             continue
@@ -459,7 +468,12 @@ def rail_points(
     """
     out = np.zeros(shape, np.uint8)
     h, w = shape
+    done: list[tuple[float, float]] = []
     for rho, theta in lines:
+        # Lines a pixel apart select the same edge pixels: test one of them.
+        if any(abs(rho - r) <= 1.0 and abs(theta - t) <= math.radians(0.5) for r, t in done):
+            continue
+        done.append((rho, theta))
         side, on_line, on_partner = thickness_constraint(
             rho, theta, ex, ey, gcos_of(theta), t_px, tolerance_px, min_ratio, min_support
         )

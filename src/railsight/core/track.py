@@ -218,7 +218,7 @@ class _Profiles:
 
 def _measure(
     grey: NDArray[np.float32], valid: NDArray[np.uint8], stations: FloatArray, tangents: FloatArray,
-    t_px: float, search_px: float, min_contrast: float, along_px: float = 1.0,
+    t_px: float, search_px: float, min_contrast: float, along_px: float = 1.0, fit: bool = True,
 ) -> _Profiles:
     """Head edges on cross profiles through ``stations`` (normal to ``tangents``)."""
     du = 0.25
@@ -228,8 +228,8 @@ def _measure(
     # Each profile is the mean of parallel profiles spread along the rail over
     # ``along_px`` (one station step): texture and noise average out, the
     # straight edge does not.
-    nv = max(1, int(round(along_px)))
-    v = (np.arange(nv) - 0.5 * (nv - 1)).astype(np.float64)
+    nv = max(1, int(round(along_px / 2.0)))  # every 2 px: ballast texture is correlated over about that
+    v = 2.0 * (np.arange(nv) - 0.5 * (nv - 1)).astype(np.float64)
     n, m = len(stations), len(u)
     bx = stations[:, 0:1] + u[None, :] * nrm[:, 0:1]
     by = stations[:, 1:2] + u[None, :] * nrm[:, 1:2]
@@ -277,7 +277,7 @@ def _measure(
     el = crossing(kl, 0.5 * (plateau + bg_l), True)
     er = crossing(kr, 0.5 * (plateau + bg_r), False)
     good = np.isfinite(el) & np.isfinite(er)
-    if good.any():
+    if fit and good.any():
         # A narrow, blurred head never reaches its plateau: fit a blurred box instead.
         fit = _fit_box(u, prof[good], el[good], er[good], bg_l[good], bg_r[good], plateau[good])
         el[good], er[good] = fit
@@ -295,7 +295,7 @@ def _measure(
 
 def _fit_box(
     u: FloatArray, prof: FloatArray, e1: FloatArray, e2: FloatArray, bl: FloatArray, br: FloatArray, a: FloatArray,
-    iterations: int = 6,
+    iterations: int = 5,
 ) -> tuple[FloatArray, FloatArray]:
     """Sub-pixel head edges by least squares of a blurred box on each profile (batched Gauss-Newton).
 
@@ -330,8 +330,9 @@ def _fit_box(
             ],
             axis=2,
         ) * w[:, :, None]
-        jtj = np.einsum("nmi,nmj->nij", jac, jac) + 1e-6 * np.eye(6)[None]
-        jtr = np.einsum("nmi,nm->ni", jac, r)
+        jt = np.ascontiguousarray(jac.transpose(0, 2, 1))
+        jtj = jt @ jac + 1e-6 * np.eye(6)[None]
+        jtr = (jt @ r[:, :, None])[:, :, 0]
         try:
             delta = np.linalg.solve(jtj, jtr[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
@@ -366,31 +367,25 @@ def _running_mean(a: FloatArray, k: int) -> FloatArray:
 
 
 def _local_residuals(points: FloatArray, ok: NDArray[np.bool_], half: int) -> FloatArray:
-    """Distance of each ok point from a quadratic fitted (least squares) to the other ok points within ``half`` stations."""
-    idx = np.flatnonzero(ok)
+    """Lateral distance of each ok point from a local quadratic (Savitzky-Golay, ±``half`` stations) through the ok points.
+
+    Stations are evenly spaced along the rail; the ones that did not measure
+    are first filled by interpolation so the filter sees a regular series.
+    """
+    from scipy.signal import savgol_filter
+
     res = np.zeros(len(points))
-    if idx.size < 5:
+    if ok.sum() < 5:
         return res
-    p = points[idx]
-    for k in range(idx.size):
-        lo, hi = max(0, k - half), min(idx.size, k + half + 1)
-        nb = np.concatenate([np.arange(lo, k), np.arange(k + 1, hi)])
-        if nb.size < 4:
-            continue
-        q = p[nb]
-        m = q.mean(axis=0)
-        d = q[-1] - q[0]
-        nd = math.hypot(*d)
-        if nd < 1e-9:
-            continue
-        ux, uy = d / nd
-        x = (q[:, 0] - m[0]) * ux + (q[:, 1] - m[1]) * uy
-        y = -(q[:, 0] - m[0]) * uy + (q[:, 1] - m[1]) * ux
-        coef = np.polyfit(x, y, 2 if nb.size >= 6 else 1)
-        x0 = (p[k, 0] - m[0]) * ux + (p[k, 1] - m[1]) * uy
-        y0 = -(p[k, 0] - m[0]) * uy + (p[k, 1] - m[1]) * ux
-        res[idx[k]] = y0 - np.polyval(coef, x0)
-    return res
+    filled = _fill(points, ok)
+    win = min(2 * half + 1, len(filled) if len(filled) % 2 else len(filled) - 1)
+    if win < 5:
+        return res
+    smooth = savgol_filter(filled, win, 2, axis=0, mode="nearest")
+    tan = _tangents(smooth)
+    diff = points - smooth
+    res = diff[:, 1] * tan[:, 0] - diff[:, 0] * tan[:, 1]
+    return np.where(ok, res, 0.0)
 
 
 def refine_rail(
@@ -424,7 +419,7 @@ def refine_rail(
     search = max(3.0, 0.03 / gsd_m)
     for _ in range(2):
         tan = _tangents(st)
-        pr = _measure(grey, vmask, st, tan, t_px, search, settings.min_contrast, step)
+        pr = _measure(grey, vmask, st, tan, t_px, search, settings.min_contrast, step, fit=False)
         if pr.ok.sum() < 2:
             return None
         st = _fill(pr.centre, pr.ok)

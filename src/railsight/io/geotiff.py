@@ -209,6 +209,8 @@ class OrthoReader:
         valid = np.zeros(shape, bool)
         if c1 <= c0 or r1 <= r0:
             return rgb, valid
+        if out_shape is not None:
+            c0, r0, c1, r1 = 0, 0, self.info.width, self.info.height
         win = Window(c0, r0, c1 - c0, r1 - r0)
         kw: dict[str, Any] = {"window": win}
         if out_shape is not None:
@@ -227,14 +229,15 @@ class OrthoReader:
             mask = ds.read_masks(1, **mkw)
             ok = mask > 0
             bands = data if layout == "rgb" else np.repeat(data[:1], 3, axis=0)
-        img = np.ascontiguousarray(np.moveaxis(bands, 0, -1))
-        if out_shape is not None:
-            rgb[...] = img
-            valid[...] = ok
-        else:
-            rgb[r0 - row : r1 - row, c0 - col : c1 - col] = img
-            valid[r0 - row : r1 - row, c0 - col : c1 - col] = ok
-        rgb[~valid] = 0
+        import cv2
+
+        img = cv2.merge([np.ascontiguousarray(b) for b in bands])  # bands-last, faster than a numpy transpose
+        if layout != "rgba" and not ok.all():
+            img[~ok] = 0  # nodata pixels carry the nodata value; RGBA's are zero already or ignored by mask
+        if out_shape is not None or (c0, r0, c1, r1) == (col, row, col + width, row + height):
+            return img, ok
+        rgb[r0 - row : r1 - row, c0 - col : c1 - col] = img
+        valid[r0 - row : r1 - row, c0 - col : c1 - col] = ok
         return rgb, valid
 
     def blocks(self, size: int, halo: int) -> Iterator[tuple[int, int, int, int]]:

@@ -123,7 +123,7 @@ def _read_block(reader: OrthoReader, core: tuple[int, int, int, int], halo: int)
     t = reader.info.transform
     from rasterio.transform import Affine
 
-    return _Block(c, r, w, h, halo, rgb, valid, t * Affine.translation(c - halo, r - halo))
+    return _Block(c, r, w, h, halo, rgb, valid, t @ Affine.translation(c - halo, r - halo))
 
 
 def _downsample(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
@@ -152,9 +152,13 @@ def _chain_inputs(
 
 def _train(
     reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, factor: int,
-    training: tuple[list[Any], list[int]] | None, progress: Progress,
+    training: tuple[list[Any], list[int]] | None, progress: Progress, halo: int = 0,
+    cache: dict[tuple[int, int, int, int], _Block] | None = None,
 ) -> tuple[Any | None, dict[str, Any]]:
-    """Fit the pixel classifier on polygons or bootstrapped labels from the first blocks."""
+    """Fit the pixel classifier on polygons or bootstrapped labels from the first blocks.
+
+    The blocks read (with ``halo``) are kept in ``cache`` for the detection pass.
+    """
     from threadpoolctl import threadpool_limits
 
     gsd = reader.info.gsd_m * factor
@@ -164,18 +168,23 @@ def _train(
     scanned = 0
     pairs = 0
     progress.start(None, "training the pixel classifier")
+    positives = 0
     for core in blocks:
-        if training is None and (used >= st.bootstrap_blocks or scanned >= 4 * st.bootstrap_blocks + 8):
+        if training is None and (
+            used >= st.bootstrap_blocks or scanned >= 4 * st.bootstrap_blocks + 8 or positives >= st.training_samples // 4
+        ):
             break
-        blk = _read_block(reader, core, 0)
-        rgb, valid = _downsample(blk.rgb, blk.valid, factor)
-        if not valid.any():
+        blk = _read_block(reader, core, halo)
+        if not blk.valid.any():
             continue
+        if cache is not None:
+            cache[core] = blk
+        rgb, valid = _downsample(blk.rgb, blk.valid, factor)
         scanned += 1
         if training is not None:
             from rasterio.transform import Affine
 
-            labels = rc.rasterize_training(training[0], training[1], blk.transform * Affine.scale(factor), valid.shape)
+            labels = rc.rasterize_training(training[0], training[1], blk.transform @ Affine.scale(factor), valid.shape)
             labels[~valid] = -1
             found = int((labels == 1).sum())
         else:
@@ -185,6 +194,7 @@ def _train(
             continue
         feats = rc.pixel_features(rgb, gsd, st.rail_head_width_m)
         x, y = rc.sample_labels(feats, labels, st.training_samples, rng)
+        positives += int(np.sum(labels == 1))
         xs.append(x)
         ys.append(y)
         used += 1
@@ -272,6 +282,54 @@ def _block_pieces(
     return out
 
 
+def _worker_count(st: DetectSettings, blocks: int) -> int:
+    import os
+
+    if st.workers == 1 or blocks < 3:
+        return 1
+    n = st.workers if st.workers > 0 else min(4, os.cpu_count() or 1)
+    return max(1, min(n, blocks))
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(path: str, reproject: str | None, model: Any, factor: int, st: DetectSettings) -> None:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cv2.setNumThreads(1)
+    _WORKER.update(reader=OrthoReader(path, reproject_to=reproject), model=model, factor=factor, st=st)
+
+
+def _worker_block(core: tuple[int, int, int, int], halo: int) -> list[tc.RailPiece]:
+    reader: OrthoReader = _WORKER["reader"]
+    blk = _read_block(reader, core, halo)
+    return _block_pieces(blk, _WORKER["model"], reader.info.gsd_m, _WORKER["factor"], _WORKER["st"])
+
+
+def _parallel_pieces(
+    reader: OrthoReader, cores: list[tuple[int, int, int, int]], halo: int, model: Any, factor: int,
+    st: DetectSettings, workers: int, progress: Progress,
+) -> list[tc.RailPiece]:
+    """Blocks in worker processes, each with its own reader (memory: one block per worker)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # fork: workers need no importable __main__ (library use from any script); each opens its own reader.
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    reproject = st.reproject_crs if reader.info.reprojected_from else None
+    pieces: list[tc.RailPiece] = []
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_worker_init, initargs=(str(reader.path), reproject, model, factor, st)
+    ) as pool:
+        for result in pool.map(_worker_block, cores, [halo] * len(cores)):
+            pieces += result
+            progress.advance()
+    return pieces
+
+
 # --------------------------------------------------------------------------- detection
 def detect_rails(
     reader: OrthoReader,
@@ -312,11 +370,12 @@ def detect_rails(
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     factor = 1 if st.method == "paper" else max(1, int(math.floor(st.chain_gsd_m / info.gsd_m + 1e-6)))
-    halo = 0 if st.method == "paper" else int(math.ceil((st.window_m + 0.5) / info.gsd_m / factor)) * factor
+    halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / info.gsd_m / factor)) * factor
     block = max(256, (st.block_px // factor) * factor)
-    cores = [b for b in reader.blocks(block, halo) if reader.block_has_data(*b)]
+    cores = list(reader.blocks(block, halo))
     polys = _training_polygons(training, info.crs) if training is not None else None
-    model, train_info = _train(reader, cores, st, factor, polys, progress)
+    cache: dict[tuple[int, int, int, int], _Block] = {}
+    model, train_info = _train(reader, cores, st, factor, polys, progress, halo, cache)
     timings["train_s"] = time.perf_counter() - t0
     warnings: list[str] = []
     pieces: list[tc.RailPiece] = []
@@ -326,11 +385,17 @@ def detect_rails(
     else:
         progress.start(len(cores), "finding rails")
         t1 = time.perf_counter()
-        for core in cores:
-            blk = _read_block(reader, core, halo)
-            pieces += _block_pieces(blk, model, info.gsd_m, factor, st)
-            progress.advance()
+        workers = _worker_count(st, len(cores))
+        if workers > 1:
+            pieces = _parallel_pieces(reader, cores, halo, model, factor, st, workers, progress)
+        else:
+            for core in cores:
+                blk = cache.pop(core, None) or _read_block(reader, core, halo)
+                pieces += _block_pieces(blk, model, info.gsd_m, factor, st)
+                progress.advance()
+        cache.clear()
         timings["blocks_s"] = time.perf_counter() - t1
+        train_info["workers"] = workers
     t2 = time.perf_counter()
     if st.method != "paper":
         pieces = tc.link_pieces(pieces, st)
@@ -423,8 +488,10 @@ def quicklook(reader: OrthoReader, res: DetectionResult, max_side: int = 1600) -
     inv = ~reader.info.transform
 
     def px(xy: NDArray[np.float64]) -> NDArray[np.int32]:
-        cols, rows = inv * (xy[:, 0], xy[:, 1])
-        return (np.stack([np.asarray(cols) / scale, np.asarray(rows) / scale], axis=1) * 16).round().astype(np.int32)
+        cols = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c
+        rows = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f
+        # Overview pixel centres: full-resolution edges / scale, minus half a pixel; cv2's 4 fractional bits.
+        return (np.stack([cols / scale - 0.5, rows / scale - 0.5], axis=1) * 16).round().astype(np.int32)
 
     thick = max(1, int(round(min(img.shape[:2]) / 400)))
     for k, trk in enumerate(res.tracks):

@@ -268,7 +268,7 @@ class DetectSettings(_Section):
         description="gauge tolerance table rows [max_speed_kph, alert_low_mm, alert_high_mm, intervention_low_mm, intervention_high_mm]; the row for project.line_speed_kph applies",
     )
     block_px: int = Field(4096, ge=256, le=8192, description="the ortho is processed in blocks of this many pixels square (memory)")
-    workers: int = Field(0, ge=0, le=64, description="processes working on blocks in parallel; 0: one per CPU core (at most 4); 1: none")
+    workers: int = Field(0, ge=0, le=64, description="threads working on blocks in parallel (each reads its own blocks); 0: one per CPU core (at most 4); 1: none")
     max_gsd_m: float = Field(0.03, gt=0, description="refuse orthos coarser than this (m/px): a rail head must span 2 px or more")
     reproject_crs: str | None = Field(None, description="read an ortho in a geographic or non-metric CRS reprojected to this projected CRS (EPSG:XXXX); null: refuse it")
 

@@ -178,7 +178,8 @@ def bootstrap_labels(
     inner = _eroded(valid)
     edges &= inner
     dil &= inner
-    segs = all_window_segments(dil, edges, gradient(top), gsd_m, settings, settings.window_m, settings.window_overlap)
+    # Overlapping windows here (a one-off on a few blocks): a pair cut by a window border is still seen whole.
+    segs = all_window_segments(dil, edges, gradient(top), gsd_m, settings, settings.window_m, max(0.5, settings.window_overlap))
     segs = [sg for sg in segs if sg.length >= 0.5 * settings.window_m / gsd_m]
     gauge_px = (settings.gauge_mm / 1000.0 + settings.rail_head_width_m) / gsd_m
     idx = gauge_pairs(segs, gauge_px, max(2.0, settings.pair_tolerance_mm / 1000.0 / gsd_m))

@@ -677,9 +677,10 @@ def track_geometry(a: RailPiece, b: RailPiece, settings: DetectSettings) -> Trac
     step = settings.gauge_step_m
     marks = np.arange(0.0, ch[-1] + 1e-9, step)
     gauge, where, keep = [], [], []
+    need = max(2, int(0.5 * step / settings.station_step_m))  # a point at a track end needs half its stations
     for m in marks:
         sel = np.abs(ch - m) <= 0.5 * step
-        if sel.sum() == 0:
+        if sel.sum() < need:
             continue
         gauge.append(1000.0 * float(np.mean(g[sel])))
         where.append((np.interp(m, ch, centre[:, 0]), np.interp(m, ch, centre[:, 1])))

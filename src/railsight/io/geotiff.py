@@ -323,7 +323,7 @@ def write_geotiff(
         profile["nodata"] = nodata
     if bands == 4:
         profile["photometric"] = "RGB"
-        profile["alpha"] = "UNASSOCIATED"
+        profile["alpha"] = "YES"
     target = Path(path)
     with atomic_path(target) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
@@ -364,7 +364,7 @@ def write_geotiff_strips(
         profile["crs"] = crs
     if bands == 4:
         profile["photometric"] = "RGB"
-        profile["alpha"] = "UNASSOCIATED"
+        profile["alpha"] = "YES"
     target = Path(path)
     with atomic_path(target) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:

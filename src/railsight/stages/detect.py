@@ -287,46 +287,46 @@ def _worker_count(st: DetectSettings, blocks: int) -> int:
 
     if st.workers == 1 or blocks < 3:
         return 1
-    n = st.workers if st.workers > 0 else min(4, os.cpu_count() or 1)
+    n = st.workers if st.workers > 0 else min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     return max(1, min(n, blocks))
-
-
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(path: str, reproject: str | None, model: Any, factor: int, st: DetectSettings) -> None:
-    import os
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    cv2.setNumThreads(1)
-    _WORKER.update(reader=OrthoReader(path, reproject_to=reproject), model=model, factor=factor, st=st)
-
-
-def _worker_block(core: tuple[int, int, int, int], halo: int) -> list[tc.RailPiece]:
-    reader: OrthoReader = _WORKER["reader"]
-    blk = _read_block(reader, core, halo)
-    return _block_pieces(blk, _WORKER["model"], reader.info.gsd_m, _WORKER["factor"], _WORKER["st"])
 
 
 def _parallel_pieces(
     reader: OrthoReader, cores: list[tuple[int, int, int, int]], halo: int, model: Any, factor: int,
     st: DetectSettings, workers: int, progress: Progress,
 ) -> list[tc.RailPiece]:
-    """Blocks in worker processes, each with its own reader (memory: one block per worker)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    """Blocks in worker threads, each with its own reader (GDAL datasets are not shared between threads).
 
-    # fork: workers need no importable __main__ (library use from any script); each opens its own reader.
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    Threads, not processes: OpenCV, NumPy and GDAL release the GIL in their
+    heavy loops, memory stays one block per worker, and nothing is forked
+    (forking a process that holds OpenCV and GDAL threads can deadlock).
+    """
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    local = threading.local()
     reproject = st.reproject_crs if reader.info.reprojected_from else None
+    opened: list[OrthoReader] = []
+    lock = threading.Lock()
+
+    def work(core: tuple[int, int, int, int]) -> list[tc.RailPiece]:
+        rd = getattr(local, "reader", None)
+        if rd is None:
+            rd = local.reader = OrthoReader(reader.path, reproject_to=reproject)
+            with lock:
+                opened.append(rd)
+        blk = _read_block(rd, core, halo)
+        return _block_pieces(blk, model, rd.info.gsd_m, factor, st)
+
     pieces: list[tc.RailPiece] = []
-    with ProcessPoolExecutor(
-        workers, mp_context=ctx, initializer=_worker_init, initargs=(str(reader.path), reproject, model, factor, st)
-    ) as pool:
-        for result in pool.map(_worker_block, cores, [halo] * len(cores)):
-            pieces += result
-            progress.advance()
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            for result in pool.map(work, cores):
+                pieces += result
+                progress.advance()
+    finally:
+        for rd in opened:
+            rd.close()
     return pieces
 
 
@@ -369,7 +369,7 @@ def detect_rails(
         )
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    factor = 1 if st.method == "paper" else max(1, int(math.floor(st.chain_gsd_m / info.gsd_m + 1e-6)))
+    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
     halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / info.gsd_m / factor)) * factor
     block = max(256, (st.block_px // factor) * factor)
     cores = list(reader.blocks(block, halo))

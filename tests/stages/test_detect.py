@@ -220,3 +220,28 @@ def test_stage_runs_in_a_project_and_skips_when_unchanged(small_ortho, tmp_path:
     assert run_stage(detect.STAGE, project, settings).outcome == "skipped"
     paper = settings.model_copy(update={"detect": settings.detect.model_copy(update={"method": "paper"})})
     assert run_stage(detect.STAGE, project, paper).outcome == "ran"  # a changed setting reruns it
+
+
+def test_training_polygons_from_gis(small_ortho, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Polygons digitised with a 'class' field train the classifier instead of the bootstrap."""
+    path, truth, _, _ = small_ortho
+    heads = [shapely.LineString(v).buffer(0.036, cap_style="flat") for v in truth.rails.values()]  # the 72 mm heads, as digitised
+    corridor = shapely.LineString(truth.centerlines[0]).buffer(2.5, cap_style="flat")
+    other = corridor.difference(shapely.unary_union([shapely.LineString(v).buffer(0.15) for v in truth.rails.values()]))
+    geoms = [*heads, other]
+    classes = np.array(["track"] * len(heads) + ["non-track"], dtype=object)
+    polys = tmp_path / "training.geojson"
+    pyogrio.raw.write(str(polys), shapely.to_wkb(np.asarray(geoms, dtype=object)), [classes], ["class"],
+                      driver="GeoJSON", geometry_type="Unknown", crs=CRS)
+    result = detect_file(path, tmp_path / "out", Settings(), training=polys)
+    summary = json.loads((tmp_path / "out" / "detect.json").read_text())
+    assert summary["details"]["training"] == "polygons" and summary["details"]["training_pixels"] > 1000
+    assert result.summary["tracks"] == 1
+    rails, _ = _read_layer(tmp_path / "out" / "rails.gpkg", "rails")
+    score = score_detection(truth, [shapely.get_coordinates(g) for g in rails], np.zeros((0, 2)), np.zeros(0))
+    assert score.rail_rmse_m <= 0.02 and score.completeness >= 0.98, score
+    bad = tmp_path / "bad.geojson"
+    pyogrio.raw.write(str(bad), shapely.to_wkb(np.asarray(geoms, dtype=object)), [np.array(["rail?"] * len(geoms), dtype=object)],
+                      ["class"], driver="GeoJSON", geometry_type="Unknown", crs=CRS)
+    with pytest.raises(InputError, match="neither track nor non-track"):
+        detect_file(path, tmp_path / "out2", Settings(), training=bad)

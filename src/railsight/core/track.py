@@ -677,7 +677,7 @@ def track_geometry(a: RailPiece, b: RailPiece, settings: DetectSettings) -> Trac
     step = settings.gauge_step_m
     marks = np.arange(0.0, ch[-1] + 1e-9, step)
     gauge, where, keep = [], [], []
-    need = max(2, int(0.5 * step / settings.station_step_m))  # a point at a track end needs half its stations
+    need = max(2, int(0.75 * step / settings.station_step_m))  # a point at a track end needs most of its stations
     for m in marks:
         sel = np.abs(ch - m) <= 0.5 * step
         if sel.sum() < need:

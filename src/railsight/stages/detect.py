@@ -145,6 +145,9 @@ def _chain_inputs(
     feats = rc.pixel_features(rgb, gsd, st.rail_head_width_m)
     with threadpool_limits(1):  # small matrices: threads only contend
         prob = rc.classify(model, feats, valid)
+    # A nearly binary class image has staircase edges whose gradients snap to a few
+    # directions; a pixel of smoothing restores them (Canny's own Gaussian step).
+    prob = cv2.GaussianBlur(prob, (0, 0), 1.0)
     edges, dil = rc.edge_image(prob, st.canny_low, st.canny_high, st.dilate_px, st.dilate_iterations)
     inner = rc._eroded(valid)
     return edges & inner, dil & inner, rc.gradient(prob)

@@ -281,6 +281,13 @@ def detect(
     from railsight.stages.detect import STAGE as DETECT
 
     proj = open_project(project)
+    if not (proj.stage_dir("ortho") / "ortho.tif").is_file():
+        from railsight.errors import ProjectError
+
+        raise ProjectError(
+            f"{proj.stage_dir('ortho') / 'ortho.tif'}: no orthophoto in the project",
+            hint=f"run 'railsight run {project} --until ortho', or use 'railsight detect --ortho FILE -o DIR'",
+        )
     settings = proj.settings()
     if training is not None:
         overrides["training"] = str(training.resolve())

@@ -245,3 +245,15 @@ def test_training_polygons_from_gis(small_ortho, tmp_path: Path) -> None:  # typ
                       ["class"], driver="GeoJSON", geometry_type="Unknown", crs=CRS)
     with pytest.raises(InputError, match="neither track nor non-track"):
         detect_file(path, tmp_path / "out2", Settings(), training=bad)
+
+
+def test_cli_project_without_ortho_says_what_to_do(tmp_path: Path) -> None:
+    from railsight.project import create_project
+
+    create_project(tmp_path / "p", Settings())
+    res = subprocess.run(
+        [sys.executable, "-m", "railsight", "detect", str(tmp_path / "p")], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == 4
+    assert "no orthophoto" in res.stderr and "--until ortho" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "p" / "detect").exists()

@@ -279,7 +279,8 @@ class _Painter:
         return img.astype(F32), valid
 
     def strips(self) -> Iterator[tuple[int, NDArray[np.uint8]]]:
-        rows = max(16, int(self.spec.strip_rows))
+        # At most ~16 M pixels a strip (memory, and OpenCV's remap limits in the texture sampler).
+        rows = max(16, min(int(self.spec.strip_rows), 16_000_000 // max(1, self.width)))
         for r in range(0, self.height, rows):
             yield r, self.strip(r, min(rows, self.height - r))
 

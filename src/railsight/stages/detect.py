@@ -426,6 +426,10 @@ def detect_rails(
     n_def = sum(len(d) for d in defects)
     if n_def:
         warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
+    log.info(
+        "%s: %d track(s), %d unpaired rail piece(s), %d defect stretch(es) in %.1f s",
+        info.path.name, len(tracks), len(unpaired), n_def, timings["total_s"],
+    )
     extra = dict(train_info)
     extra.update({"blocks": len(cores), "chain_factor": factor, "tolerance_row": row, "rail_pieces": len(pieces)})
     return DetectionResult(info.crs, info.gsd_m, tracks, unpaired, devs, stats, defects, warnings, timings, extra)
@@ -574,8 +578,6 @@ def detect_file(
             with atomic_dir(out_dir) as tmp:
                 write_outputs(tmp, reader, res, st, settings.project.line_speed_kph)
             outputs = [out_dir / "rails.gpkg", out_dir / "quicklook.png", out_dir / "detect.json"]
-    for w in res.warnings:
-        log.warning("%s", w)
     return StageResult(outputs, list(res.warnings), _brief(res))
 
 

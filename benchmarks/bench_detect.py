@@ -9,10 +9,11 @@ Speed: a straight single-track corridor at 1 cm GSD (rendered once into
 through :func:`railsight.stages.detect.detect_rails` in a fresh process per
 length; prints wall time, CPU time (the process and its block workers), km of
 track per minute of wall time and per CPU minute, and the peak resident
-memory of the process and of its largest worker.  The target is >= 5 km/min
+memory of the process (blocks run in threads).  The target is >= 5 km/min
 on this (2-core, shared) machine; the machine's load average is printed with
 each figure, since other work on it slows the wall time.  Memory is bounded
-by tiling: the peak should hardly grow with the length.
+by tiling: the peak should hardly grow with the length (GDAL's tile cache is
+capped at 128 MB here; by default it may take 5 % of the RAM).
 
 Accuracy: the test suite's four scenarios (straight, R = 300 m curve, two
 tracks with a cable trough and a +20 mm widening, 2 cm noisy; bearings off
@@ -82,7 +83,10 @@ def _run_speed(path: str, queue: Any) -> None:
 
 
 def speed(lengths: list[float], cache: Path) -> None:
-    print("== speed and memory (1 cm GSD, single straight track)")
+    # GDAL keeps decoded tiles in a cache of up to 5 % of the RAM by default, which the
+    # peak RSS would show as growth with the length; bound it to see the tiling's own bound.
+    os.environ.setdefault("GDAL_CACHEMAX", "128")
+    print(f"== speed and memory (1 cm GSD, single straight track; GDAL_CACHEMAX={os.environ['GDAL_CACHEMAX']} MB)")
     ctx = multiprocessing.get_context("spawn")  # a clean process per run: honest peak memory
     for length in lengths:
         path = _corridor(cache, length)
@@ -98,7 +102,7 @@ def speed(lengths: list[float], cache: Path) -> None:
             f"wall {r['wall_s']:6.1f} s = {km / (r['wall_s'] / 60):5.2f} km/min; "
             f"CPU {r['cpu_s']:6.1f} s = {km / (r['cpu_s'] / 60):5.2f} km per CPU-min "
             f"(target >= 5 km/min: wall ratio {km / (r['wall_s'] / 60) / 5:.2f}); "
-            f"peak RSS {r['rss_mb']:.0f} MB, largest worker {r['worker_rss_mb']:.0f} MB; "
+            f"peak RSS {r['rss_mb']:.0f} MB; "
             f"found {r['length_m']:.0f} m in {r['tracks']} track(s)",
             flush=True,
         )

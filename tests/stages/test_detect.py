@@ -93,6 +93,16 @@ def test_accuracy_on_simulated_orthos(detected: tuple[str, OrthoTruth, Path]) ->
     centres, _ = _read_layer(gpkg, "centerlines")
     assert len(centres) == sc.tracks, name
     assert sorted(rattr["side"]) == ["left", "right"] * sc.tracks or sorted(rattr["side"]) == sorted(["left", "right"] * sc.tracks)
+    # Parallel tracks run the same way, and each left rail lies left of its centre line.
+    dirs = [np.subtract(*shapely.get_coordinates(c)[[-1, 0]]) for c in centres]
+    assert all(float(np.dot(dirs[0], d)) > 0 for d in dirs)
+    for line, tid, side in zip(rails, rattr["track_id"], rattr["side"], strict=True):
+        c = shapely.get_coordinates(centres[int(tid)])
+        mid = shapely.get_coordinates(line)[len(shapely.get_coordinates(line)) // 2]
+        i = int(np.argmin(np.hypot(*(c - mid).T)))
+        u = c[min(i + 1, len(c) - 1)] - c[max(i - 1, 0)]
+        cross = u[0] * (mid - c[i])[1] - u[1] * (mid - c[i])[0]
+        assert (cross > 0) == (side == "left"), (tid, side)
     gxy = shapely.get_coordinates(np.asarray(points, dtype=object))
     score = score_detection(truth, [shapely.get_coordinates(g) for g in rails], gxy, gattr["gauge_mm"])
     assert score.rail_rmse_m <= 0.02, score

@@ -175,6 +175,6 @@ def test_pairing_by_gauge_and_sides() -> None:
     trk = tc.track_geometry(pieces[0], pieces[1], st)
     assert trk is not None
     assert np.allclose(trk.gauge_mm, 1435.0, atol=1e-6)
-    assert trk.left.centre[0, 1] > 0 > trk.right.centre[0, 1]  # east-going: left is north
+    assert trk.left.centre[0, 1] > 0 > trk.right.centre[0, 1]  # east-going (bearing 90°): left is north
     assert np.allclose(trk.centerline[:, 1], 0.0)
     assert trk.chainage_m[0] == 0.0 and trk.chainage_m[-1] >= 19.0  # every metre of the 20 m track

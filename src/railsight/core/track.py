@@ -520,28 +520,60 @@ def orient_edges(piece: RailPiece) -> RailPiece:
     return piece
 
 
-def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiece | None:
-    """``a`` and ``b`` joined into one rail when they are the same rail (overlapping or continuing), else None."""
-    import shapely
+def nearest_on_polyline(line: FloatArray, pts: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """For each point, the nearest point on an ordered polyline, the distance, and whether it falls inside (not at an end).
 
-    ta, tb = _tangents(a.centre), _tangents(b.centre)
+    A KD-tree finds the nearest vertex; the feet on its two segments decide
+    (O(N log N); the polyline's vertices are dense, a station every few decimetres).
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(line)
+    _, j = cKDTree(line).query(pts)
+    best_q = line[j].copy()
+    best_d = np.hypot(*(pts - best_q).T)
+    best_t = np.where(j == 0, 0.0, np.where(j == n - 1, 1.0, 0.5))  # position class: 0 start, 1 end, else inside
+    for k0 in (j - 1, j):
+        k0 = np.clip(k0, 0, n - 2)
+        a, b = line[k0], line[k0 + 1]
+        ab = b - a
+        den = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+        t = np.sum((pts - a) * ab, axis=1) / den
+        tc = np.clip(t, 0.0, 1.0)
+        q = a + tc[:, None] * ab
+        d = np.hypot(*(pts - q).T)
+        better = d < best_d - 1e-12
+        best_q[better] = q[better]
+        best_d[better] = d[better]
+        at_start = (k0 == 0) & (t <= 0.0)
+        at_end = (k0 == n - 2) & (t >= 1.0)
+        best_t[better] = np.where(at_start[better], 0.0, np.where(at_end[better], 1.0, 0.5))
+    return best_q, best_d, best_t == 0.5
+
+
+def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiece | None:
+    """``a`` and ``b`` joined into one rail when they are the same rail (overlapping or continuing), else None.
+
+    Only the ends matter: ``b``'s stations before ``a``'s start or beyond its end
+    (along ``a``'s end tangents) are added; where they overlap, ``b`` must run on
+    ``a`` within 2 cm.
+    """
     if float((b.centre[-1] - b.centre[0]) @ (a.centre[-1] - a.centre[0])) < 0:
         b = b.reversed()
-        tb = -tb[::-1]
-    line = shapely.linestrings(a.centre)
-    pts = shapely.points(b.centre)
-    proj = np.asarray(shapely.line_locate_point(line, pts))
-    dist = np.asarray(shapely.distance(line, pts))
-    inside = (proj > 1e-6) & (proj < line.length - 1e-6)
+    ta, tb = _tangents(a.centre), _tangents(b.centre)
+    before = (b.centre - a.centre[0]) @ ta[0] < 0
+    after = (b.centre - a.centre[-1]) @ ta[-1] > 0
+    inside = ~before & ~after
     if inside.any():
-        # Overlapping: the same rail only if b runs on a (within 2 cm) where they overlap.
-        if float(np.median(dist[inside])) > 0.02 or float(np.abs(ta[len(a) // 2] @ tb[len(b) // 2])) < math.cos(math.radians(5)):
+        idx = np.flatnonzero(inside)
+        idx = idx[:: max(1, idx.size // 40)]
+        _, dist, _ = nearest_on_polyline(a.centre, b.centre[idx])
+        if float(np.median(dist)) > 0.02 or float(ta[len(a) // 2] @ tb[idx[len(idx) // 2]]) < math.cos(math.radians(5)):
             return None
     else:
-        # End to end: b starts beyond a's end (or ends before its start), aligned, laterally close.
-        if proj[0] >= line.length - 1e-6:
+        if after.all():
             gapv, ua, ub = b.centre[0] - a.centre[-1], ta[-1], tb[0]
-        elif proj[-1] <= 1e-6:
+        elif before.all():
             gapv, ua, ub = a.centre[0] - b.centre[-1], tb[-1], ta[0]
         else:
             return None
@@ -549,8 +581,6 @@ def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiec
         lat = abs(float(gapv[0] * ua[1] - gapv[1] * ua[0]))
         if not (0.0 <= along <= settings.link_gap_m and lat <= 0.03 + 0.01 * along and float(ua @ ub) >= math.cos(math.radians(5))):
             return None
-    before = proj <= 1e-6
-    after = proj >= line.length - 1e-6
     if before.sum() + after.sum() == 0:
         return a
     return RailPiece(
@@ -597,14 +627,8 @@ def link_pieces(pieces: list[RailPiece], settings: DetectSettings) -> list[RailP
 
 def _separation(a: RailPiece, b: RailPiece) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Distance from each centre point of ``a`` to ``b``'s centre line, and where it falls inside ``b``."""
-    import shapely
-
-    line = shapely.linestrings(b.centre)
-    pts = shapely.points(a.centre)
-    proj = shapely.line_locate_point(line, pts)
-    dist = shapely.distance(line, pts)
-    inside = (proj > 1e-6) & (proj < line.length - 1e-6)
-    return np.asarray(dist), np.asarray(inside)
+    _, dist, inside = nearest_on_polyline(b.centre, a.centre)
+    return dist, inside
 
 
 def pair_rails(pieces: list[RailPiece], settings: DetectSettings) -> list[tuple[int, int]]:
@@ -614,17 +638,23 @@ def pair_rails(pieces: list[RailPiece], settings: DetectSettings) -> list[tuple[
     """
     want = settings.gauge_mm / 1000.0 + settings.rail_head_width_m
     tol = settings.pair_tolerance_mm / 1000.0
-    cands = []
-    for i in range(len(pieces)):
-        for j in range(i + 1, len(pieces)):
-            a, b = pieces[i], pieces[j]
-            if a.length < b.length:
-                a, b = b, a
-            dist, inside = _separation(b, a)
-            good = inside & (np.abs(dist - want) <= tol)
-            overlap = float(good.sum()) * settings.station_step_m
-            if overlap >= settings.min_track_m and good.sum() >= 0.5 * inside.sum():
-                cands.append((overlap, i, j))
+    import shapely
+
+    cands: list[tuple[float, int, int]] = []
+    if len(pieces) < 2:
+        return []
+    tree_lines = [shapely.linestrings(p.centre[:: max(1, len(p) // 200)] if len(p) > 400 else p.centre) for p in pieces]
+    tree = shapely.STRtree(tree_lines)
+    near = {(int(i), int(j)) for i, j in zip(*tree.query(tree_lines, predicate="dwithin", distance=want + tol + 0.1), strict=True) if i < j}
+    for i, j in sorted(near):
+        a, b = pieces[i], pieces[j]
+        if a.length < b.length:
+            a, b = b, a
+        dist, inside = _separation(b, a)
+        good = inside & (np.abs(dist - want) <= tol)
+        overlap = float(good.sum()) * settings.station_step_m
+        if overlap >= settings.min_track_m and good.sum() >= 0.5 * inside.sum():
+            cands.append((overlap, i, j))
     used: set[int] = set()
     out = []
     for _, i, j in sorted(cands, reverse=True):
@@ -636,9 +666,15 @@ def pair_rails(pieces: list[RailPiece], settings: DetectSettings) -> list[tuple[
 
 
 def _canonical(a: RailPiece, b: RailPiece) -> tuple[RailPiece, RailPiece]:
-    """Orient a pair the same way (east-going, else north-going) and return ``(left, right)``."""
+    """Orient a pair the same way and return ``(left, right)``.
+
+    Chainage increases towards a bearing in [315°, 135°) (north-west through
+    north to south-east), so parallel tracks run the same way and a track
+    along an image axis is not turned by a rounding error.
+    """
     d = a.centre[-1] - a.centre[0]
-    if d[0] < 0 or (abs(d[0]) < 1e-9 and d[1] < 0):
+    bearing = math.degrees(math.atan2(d[0], d[1])) % 360.0
+    if 135.0 <= bearing < 315.0:
         a = a.reversed()
     if float((b.centre[-1] - b.centre[0]) @ (a.centre[-1] - a.centre[0])) < 0:
         b = b.reversed()
@@ -663,13 +699,10 @@ def track_geometry(a: RailPiece, b: RailPiece, settings: DetectSettings) -> Trac
 
     left, right = _canonical(a, b)
     inner_l = left.right
-    inner_r = shapely.linestrings(right.left)
-    pts = shapely.points(inner_l)
-    proj = shapely.line_locate_point(inner_r, pts)
-    inside = (proj > 1e-6) & (proj < inner_r.length - 1e-6)
+    q_all, _, inside = nearest_on_polyline(right.left, inner_l)
     if inside.sum() < 2:
         return None
-    q = shapely.get_coordinates(shapely.line_interpolate_point(inner_r, proj[inside]))
+    q = q_all[inside]
     p = inner_l[inside]
     g = np.hypot(*(p - q).T)
     centre = 0.5 * (p + q)

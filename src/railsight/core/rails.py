@@ -175,7 +175,7 @@ def bootstrap_labels(
     top = cv2.morphologyEx(g, cv2.MORPH_TOPHAT, k)
     top = cv2.normalize(top, None, 0, 255, cv2.NORM_MINMAX) if top.max() > 0 else top
     edges, dil = edge_image(top, 60, 150, settings.dilate_px, settings.dilate_iterations)
-    inner = _eroded(valid)
+    inner = valid_interior(valid)
     edges &= inner
     dil &= inner
     # Overlapping windows here (a one-off on a few blocks): a pair cut by a window border is still seen whole.
@@ -298,7 +298,8 @@ def classify(model: Any, features: NDArray[np.float32], valid: NDArray[np.bool_]
 
 
 # --------------------------------------------------------------------------- edges and lines
-def _eroded(valid: NDArray[np.bool_], px: int = 5) -> NDArray[np.bool_]:
+def valid_interior(valid: NDArray[np.bool_], px: int = 5) -> NDArray[np.bool_]:
+    """Valid pixels at least ``px // 2`` from no-data (edges of the data are not rail edges)."""
     k = np.ones((px, px), np.uint8)
     return cv2.erode(valid.astype(np.uint8), k).astype(bool)
 

@@ -149,7 +149,7 @@ def _chain_inputs(
     # directions; a pixel of smoothing restores them (Canny's own Gaussian step).
     prob = cv2.GaussianBlur(prob, (0, 0), 1.0)
     edges, dil = rc.edge_image(prob, st.canny_low, st.canny_high, st.dilate_px, st.dilate_iterations)
-    inner = rc._eroded(valid)
+    inner = rc.valid_interior(valid)
     return edges & inner, dil & inner, rc.gradient(prob)
 
 

@@ -20,7 +20,7 @@ demo: install
 	$(BIN)/railsight demo $(DEMO_DIR) --overwrite
 
 test: install chromium
-	$(BIN)/python -m pytest -n 2 --durations=15 tests
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 tests
 
 # Headless Chromium for the report's render test: Debian's package, installed when
 # missing and we may (root with apt); otherwise that one test is skipped, saying why.

@@ -302,6 +302,9 @@ class DetectSettings(_Section):
     method: Literal["railsight", "paper"] = Field(
         "railsight", description="railsight: windows along the track, chained curves, sub-pixel running edges; paper: the plain chain per tile"
     )
+    fill_gap_m: float = Field(
+        0.12, ge=0, description="no-data gaps narrower than this are filled before detection (the hole a true ortho has beside each rail head; m)"
+    )
     training: str | None = Field(
         None, description="training polygons (GeoPackage/GeoJSON) with a 'class' field (track / non-track); null: bootstrap labels from rail pairs at gauge"
     )

@@ -218,7 +218,7 @@ def test_stage_runs_in_a_project_and_skips_when_unchanged(small_ortho, tmp_path:
     ortho = project.stage_dir("ortho") / "ortho.tif"
     ortho.parent.mkdir(parents=True)
     shutil.copy(path, ortho)
-    # Stand in for the ortho stage (not yet in the pipeline): its output recorded as done.
+    # An ortho placed by hand, recorded as the ortho stage's output.
     prints = {"ortho/ortho.tif": next(iter(fingerprint_paths([ortho]).values()))}
     project.manifest().set("ortho", StageRecord("done", "x", {}, outputs=prints))
     settings = project.settings()

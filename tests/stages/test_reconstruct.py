@@ -27,7 +27,8 @@ from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import Project, create_project, open_project
 from railsight.stages.reconstruct import CHECKPOINT_COLUMNS, read_inputs
 
-pytestmark = pytest.mark.slow
+# One reconstruction serves every test here: keep them on one xdist worker.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("reconstruct")]
 
 
 @pytest.fixture(scope="module")
@@ -149,3 +150,18 @@ def test_cli_bad_survey_exits_cleanly_and_keeps_the_model(reconstructed: tuple[P
     assert "Traceback" not in result.stderr and str(far) in result.stderr
     assert len(result.stderr.strip().splitlines()) <= 2  # the message and its hint
     assert (copy.root / "reconstruction/summary.json").read_bytes() == before
+
+
+def test_the_chain_after_it_maps_the_rails(reconstructed: tuple[Project, Path], tmp_path: Path) -> None:
+    """ortho, detect and evaluate on the real reconstruction (not the truth): rails within 2 cm of truth."""
+    project, _ = reconstructed
+    copy = _copy_project(project, tmp_path / "chain", project.settings())
+    settings = copy.settings()
+    for name in ("ortho", "detect", "evaluate"):
+        assert run_stage(stage_by_name(name), copy, settings).outcome == "ran"
+    metrics = json.loads((copy.root / "evaluate/metrics.json").read_text())
+    assert metrics["reference"]["rail_rmse_m"] == "truth"
+    assert metrics["rail_rmse_m"] <= 0.02, metrics
+    assert metrics["gauge_rmse_mm"] <= 10.0, metrics
+    assert metrics["false_detection_m"] <= 2.0
+    assert metrics["completeness"] >= 0.8

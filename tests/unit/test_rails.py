@@ -178,3 +178,19 @@ def test_pairing_by_gauge_and_sides() -> None:
     assert trk.left.centre[0, 1] > 0 > trk.right.centre[0, 1]  # east-going (bearing 90°): left is north
     assert np.allclose(trk.centerline[:, 1], 0.0)
     assert trk.chainage_m[0] == 0.0 and trk.chainage_m[-1] >= 19.0  # every metre of the 20 m track
+
+
+def test_fill_small_gaps_fills_the_hole_beside_a_rail_head_but_not_the_outside() -> None:
+    from railsight.core.rails import fill_small_gaps
+
+    rgb = np.full((60, 80, 3), 120, np.uint8)
+    rgb[:, 30:37] = 200  # a 7 px rail head
+    valid = np.ones((60, 80), bool)
+    valid[:, 24:30] = False  # the 6 px hole the head hides from every camera
+    valid[:, 60:] = False  # outside the corridor: 20 px wide
+    out, ok = fill_small_gaps(rgb, valid, max_gap_px=12)
+    assert ok[:, 24:30].all() and not ok[:, 62:].any()
+    assert (out[:, 24:30] == 120).all()  # flat fill with the median, not the head's colour
+    assert (out[:, 30:37] == 200).all() and (out[:, 29] != out[:, 30]).all()  # the head's edge stays a sharp step
+    same, same_ok = fill_small_gaps(rgb, valid, max_gap_px=0)
+    assert same is rgb and same_ok is valid

@@ -298,6 +298,41 @@ def classify(model: Any, features: NDArray[np.float32], valid: NDArray[np.bool_]
 
 
 # --------------------------------------------------------------------------- edges and lines
+def fill_small_gaps(rgb: U8, valid: NDArray[np.bool_], max_gap_px: int) -> tuple[U8, NDArray[np.bool_]]:
+    """Fill no-data gaps narrower than ``max_gap_px`` with the median colour of the valid pixels.
+
+    A true orthophoto has a thin hole beside each rail head, where the rail
+    hides the ground from every camera; without filling, the head's edge
+    there borders no-data and is discarded as a data edge.  A flat fill keeps
+    the head's edge a sharp step where it is (an inpainting would smear the
+    head into the gap and move the edge outward).
+
+    Parameters
+    ----------
+    rgb
+        ``(H, W, 3)`` colours.
+    valid
+        ``(H, W)`` validity.
+    max_gap_px
+        Widest gap to fill (pixels); 0 fills nothing.
+
+    Returns
+    -------
+    rgb, valid
+        Copies with the gaps filled and marked valid.
+    """
+    if max_gap_px <= 0 or valid.all() or not valid.any():
+        return rgb, valid
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * (max_gap_px // 2) + 1,) * 2)
+    closed = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+    gaps = closed & ~valid
+    if not gaps.any():
+        return rgb, valid
+    out = rgb.copy()
+    out[gaps] = np.median(rgb[valid], axis=0).astype(np.uint8)
+    return out, valid | gaps
+
+
 def valid_interior(valid: NDArray[np.bool_], px: int = 5) -> NDArray[np.bool_]:
     """Valid pixels at least ``px // 2`` from no-data (edges of the data are not rail edges)."""
     k = np.ones((px, px), np.uint8)

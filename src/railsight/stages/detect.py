@@ -117,9 +117,14 @@ class _Block:
     transform: Any  # full-resolution transform of the read window (halo included)
 
 
-def _read_block(reader: OrthoReader, core: tuple[int, int, int, int], halo: int) -> _Block:
+def _gap_px(st: DetectSettings, gsd_m: float) -> int:
+    return int(round(st.fill_gap_m / gsd_m)) if gsd_m > 0 else 0
+
+
+def _read_block(reader: OrthoReader, core: tuple[int, int, int, int], halo: int, fill_gap_px: int = 0) -> _Block:
     c, r, w, h = core
     rgb, valid = reader.read(c - halo, r - halo, w + 2 * halo, h + 2 * halo)
+    rgb, valid = rc.fill_small_gaps(rgb, valid, fill_gap_px)
     t = reader.info.transform
     from rasterio.transform import Affine
 
@@ -177,7 +182,7 @@ def _train(
             used >= st.bootstrap_blocks or scanned >= 4 * st.bootstrap_blocks + 8 or positives >= st.training_samples // 4
         ):
             break
-        blk = _read_block(reader, core, halo)
+        blk = _read_block(reader, core, halo, _gap_px(st, reader.info.gsd_m))
         if not blk.valid.any():
             continue
         if cache is not None:
@@ -318,7 +323,7 @@ def _parallel_pieces(
             rd = local.reader = OrthoReader(reader.path, reproject_to=reproject)
             with lock:
                 opened.append(rd)
-        blk = _read_block(rd, core, halo)
+        blk = _read_block(rd, core, halo, _gap_px(st, rd.info.gsd_m))
         return _block_pieces(blk, model, rd.info.gsd_m, factor, st)
 
     pieces: list[tc.RailPiece] = []
@@ -393,7 +398,7 @@ def detect_rails(
             pieces = _parallel_pieces(reader, cores, halo, model, factor, st, workers, progress)
         else:
             for core in cores:
-                blk = cache.pop(core, None) or _read_block(reader, core, halo)
+                blk = cache.pop(core, None) or _read_block(reader, core, halo, _gap_px(st, reader.info.gsd_m))
                 pieces += _block_pieces(blk, model, info.gsd_m, factor, st)
                 progress.advance()
         cache.clear()
@@ -620,9 +625,11 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
 
 def _applies(project: Project, settings: Settings) -> str | None:
-    """No orthophoto (no georeferenced model), nothing to detect in."""
+    """No orthophoto (no georeferenced model), nothing to detect in; an ortho already in place is used."""
     from railsight.stages.ortho import STAGE as ORTHO
 
+    if _ortho_path(project).is_file():
+        return None
     reason = ORTHO.applies(project, settings)
     return f"no orthophoto ({reason})" if reason else None
 

@@ -601,9 +601,11 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
 
 
 def _applies(project: Project, settings: Settings) -> str | None:
-    """No georeferenced model (no GNSS), no orthophoto."""
+    """No georeferenced model (no GNSS), no orthophoto; a reconstruction already in place is used."""
     from railsight.stages.reconstruct import STAGE as RECONSTRUCT
 
+    if (project.stage_dir("reconstruction") / "georef.json").is_file():
+        return None
     reason = RECONSTRUCT.applies(project, settings)
     return f"no reconstruction ({reason})" if reason else None
 

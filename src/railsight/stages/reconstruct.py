@@ -651,6 +651,9 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     warnings = list(checked.warnings)
     if cfg.seed >= 0:
         pycolmap.set_random_seed(cfg.seed)
+    # COLMAP logs every image and pair through glog (thousands of lines on stderr):
+    # only its warnings, unless railsight itself is asked for debug output.
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 1
     out_dir = project.stage_dir("reconstruction")
     with atomic_dir(out_dir) as tmp:
         work = tmp / "work"

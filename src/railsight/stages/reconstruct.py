@@ -497,6 +497,14 @@ def _gcp_bundle_adjustment(
             rots.append(mat[:, :3])
             trans.append(mat[:, 3])
         gnss = np.asarray([kfs.local[index[rec.images[i].name]] for i in image_ids], dtype=np.float64)
+        # GNSS shift parameter, as in a combined GNSS/GCP block adjustment: the camera
+        # positions may share an offset (mostly along the track: 8 m/s x 12 ms of clock
+        # sync is 10 cm at 30 km/h) that the GCPs, now defining the datum, reveal.  The
+        # priors then hold the shape of the path, not its offset.
+        centres = np.asarray([rec.images[i].projection_center() for i in image_ids], dtype=np.float64)
+        known = np.all(np.isfinite(gnss), axis=1)
+        shift = np.median(centres[known] - gnss[known], axis=0) if known.sum() >= 3 else np.zeros(3)
+        gnss = gnss + shift
         # Tie points with their observations (track length >= 2 by construction of the model).
         pids = sorted(rec.point3D_ids())
         if cfg.adjust_max_points and len(pids) > cfg.adjust_max_points:
@@ -550,7 +558,8 @@ def _gcp_bundle_adjustment(
         rec.update_point_3d_errors()
         report[str(m)] = {
             **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
-            "tie_points": len(pids), "cameras": len(image_ids), "seconds": round(time.time() - t0, 3),
+            "tie_points": len(pids), "cameras": len(image_ids), "gnss_shift_m": [round(float(v), 4) for v in shift],
+            "seconds": round(time.time() - t0, 3),
         }
     return report
 
@@ -757,14 +766,19 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 for m, rep in gcp_report["bundle_adjustment"].items():
                     if "skipped" in rep:
                         warnings.append(f"GCP bundle adjustment of model {m} skipped: {rep['skipped']}")
-            # GCP residuals after everything: re-triangulate in the final model.
+            # GCP residuals after everything: re-triangulate in the final model.  As for
+            # check points, the RMSE is over those the train drove past: one ahead of the
+            # last key frame is triangulated from a few distant, nearly collinear views.
             res = []
+            track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
             for gid in inlier_ids:
                 xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
                 if xyz is not None:
                     d = xyz - control_local[gid]
-                    res.append(d)
-                    gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px)}
+                    inside = bool(within_track_span(control_local[gid][None], track)[0])
+                    if inside:
+                        res.append(d)
+                    gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px), "inside": inside}
             gcp_rmse = _rms(np.asarray(res)) if res else math.nan
             track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
             for gid in sorted(g for g in control_local if kind.get(g) == "check"):

@@ -203,6 +203,9 @@ class ReconstructSettings(_Section):
     gcp_bundle_adjustment: bool = Field(
         True, description="bundle-adjust poses and tie points with the GCPs as fixed control and the GNSS centres as priors (SciPy)"
     )
+    gnss_shift_min_gcps: int = Field(
+        3, ge=0, description="estimate a common GNSS shift (clock-sync error) in the GCP adjustment when at least this many GCPs lie along the driven track; 0: never"
+    )
     gcp_sigma_px: float = Field(0.5, gt=0, description="standard deviation of a GCP target's image position in the adjustment (px)")
     tie_sigma_px: float = Field(1.0, gt=0, description="standard deviation of a tie-point image position in the adjustment (px)")
     adjust_loss_scale: float = Field(2.0, gt=0, description="robust (Huber) loss scale of the GCP adjustment, in standard deviations")

@@ -467,7 +467,8 @@ def _triangulate(models: list[Any], obs: list[_Obs], max_px: float) -> tuple[NDA
 
 
 def _gcp_bundle_adjustment(
-    models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], kfs: _KeyFrames, cfg: ReconstructSettings
+    models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], kfs: _KeyFrames, cfg: ReconstructSettings,
+    estimate_shift: bool = True,
 ) -> dict[str, Any]:
     """Adjust each model with the GCPs as fixed control, GNSS centres as priors; write poses and points back.
 
@@ -503,7 +504,7 @@ def _gcp_bundle_adjustment(
         # priors then hold the shape of the path, not its offset.
         centres = np.asarray([rec.images[i].projection_center() for i in image_ids], dtype=np.float64)
         known = np.all(np.isfinite(gnss), axis=1)
-        shift = np.median(centres[known] - gnss[known], axis=0) if known.sum() >= 3 else np.zeros(3)
+        shift = np.median(centres[known] - gnss[known], axis=0) if estimate_shift and known.sum() >= 3 else np.zeros(3)
         gnss = gnss + shift
         # Tie points with their observations (track length >= 2 by construction of the model).
         pids = sorted(rec.point3D_ids())
@@ -761,7 +762,15 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             if cfg.gcp_bundle_adjustment and inlier_ids:
                 progress.start(None, "bundle adjustment with GCPs")
                 t_ba = time.time()
-                gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(models, {g: control_local[g] for g in inlier_ids}, obs, kfs, cfg)
+                # The shift is only as good as the GCP datum: it needs GCPs where the train
+                # drove (on the demo, 2 such GCPs and one far ahead gave a 7 cm wrong shift).
+                track_xy = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
+                inside_gcps = sum(bool(within_track_span(control_local[g][None], track_xy)[0]) for g in inlier_ids)
+                shift_ok = cfg.gnss_shift_min_gcps > 0 and gcp_report["similarity"] is not None and inside_gcps >= cfg.gnss_shift_min_gcps
+                gcp_report["gnss_shift_estimated"] = shift_ok
+                gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(
+                    models, {g: control_local[g] for g in inlier_ids}, obs, kfs, cfg, estimate_shift=shift_ok
+                )
                 timings_extra["gcp_adjustment_s"] = round(time.time() - t_ba, 3)
                 for m, rep in gcp_report["bundle_adjustment"].items():
                     if "skipped" in rep:

@@ -306,33 +306,44 @@ def write_geotiff(
         Tile side in pixels.
     """
     import rasterio
-    from rasterio.enums import ColorInterp
 
     arr = np.asarray(image)
     if arr.ndim == 2:
         arr = arr[:, :, None]
     h, w, bands = arr.shape
+    profile = _profile(w, h, bands, arr.dtype.name, transform, crs, tile)
+    if nodata is not None:
+        profile["nodata"] = nodata
+    target = Path(path)
+    with atomic_path(target) as tmp:
+        with rasterio.open(tmp, "w", **profile) as dst:
+            dst.write(np.moveaxis(arr, -1, 0))
+            _set_colours(dst, bands)
+    return target
+
+
+def _profile(width: int, height: int, bands: int, dtype: str, transform: Any, crs: str | None, tile: int) -> dict[str, Any]:
+    """Creation options of a tiled, DEFLATE-compressed GeoTIFF (RGBA: band 4 is alpha)."""
     profile: dict[str, Any] = {
-        "driver": "GTiff", "width": w, "height": h, "count": bands, "dtype": arr.dtype.name,
+        "driver": "GTiff", "width": int(width), "height": int(height), "count": bands, "dtype": dtype,
         "transform": transform, "compress": "deflate", "predictor": 2, "tiled": True,
         "blockxsize": tile, "blockysize": tile, "interleave": "pixel",
     }
     if crs is not None:
         profile["crs"] = crs
-    if nodata is not None:
-        profile["nodata"] = nodata
     if bands == 4:
         profile["photometric"] = "RGB"
         profile["alpha"] = "YES"
-    target = Path(path)
-    with atomic_path(target) as tmp:
-        with rasterio.open(tmp, "w", **profile) as dst:
-            dst.write(np.moveaxis(arr, -1, 0))
-            if bands == 4:
-                dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue, ColorInterp.alpha]
-            elif bands == 3:
-                dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
-    return target
+    return profile
+
+
+def _set_colours(dst: Any, bands: int) -> None:
+    from rasterio.enums import ColorInterp
+
+    if bands == 4:
+        dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue, ColorInterp.alpha]
+    elif bands == 3:
+        dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
 
 
 def write_geotiff_strips(
@@ -352,24 +363,13 @@ def write_geotiff_strips(
     so a corridor ortho at an oblique bearing stays small on disk.
     """
     import rasterio
-    from rasterio.enums import ColorInterp
     from rasterio.windows import Window
 
-    profile: dict[str, Any] = {
-        "driver": "GTiff", "width": int(width), "height": int(height), "count": bands, "dtype": "uint8",
-        "transform": transform, "compress": "deflate", "predictor": 2, "tiled": True,
-        "blockxsize": tile, "blockysize": tile, "interleave": "pixel", "sparse_ok": True,
-    }
-    if crs is not None:
-        profile["crs"] = crs
-    if bands == 4:
-        profile["photometric"] = "RGB"
-        profile["alpha"] = "YES"
+    profile = _profile(width, height, bands, "uint8", transform, crs, tile) | {"sparse_ok": True}
     target = Path(path)
     with atomic_path(target) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
-            if bands == 4:
-                dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue, ColorInterp.alpha]
+            _set_colours(dst, bands)
             for row0, strip in strips:
                 if not strip.any():
                     continue

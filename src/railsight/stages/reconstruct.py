@@ -100,6 +100,15 @@ class _KeyFrames:
     camera: dict[str, Any]
     undistorted: bool
 
+    @property
+    def track(self) -> NDArray[np.float64]:
+        """The GNSS camera positions that are known, in key-frame order (local coordinates)."""
+        return self.local[np.all(np.isfinite(self.local), axis=1)]
+
+    def drove_past(self, xyz: NDArray[np.float64]) -> bool:
+        """Whether a point (local coordinates) lies alongside the key frames' track, not beyond its ends."""
+        return bool(within_track_span(np.asarray(xyz)[None], self.track)[0])
+
 
 def _read_keyframes(project: Project, cfg: ReconstructSettings) -> _KeyFrames:
     kf_dir = project.stage_dir("keyframes")
@@ -367,7 +376,7 @@ def _read_control(project: Project, settings: Settings, kfs: _KeyFrames) -> _Con
     if len(pts) == 0:
         return None
     xyz = pts.xyz() - kfs.origin
-    track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
+    track = kfs.track
     d = np.min(np.linalg.norm(xyz[:, None, :2] - track[None, :, :2], axis=2), axis=1)
     if np.all(d > cfg.max_gnss_offset_m):
         raise InputError(
@@ -764,8 +773,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 t_ba = time.time()
                 # The shift is only as good as the GCP datum: it needs GCPs where the train
                 # drove (on the demo, 2 such GCPs and one far ahead gave a 7 cm wrong shift).
-                track_xy = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
-                inside_gcps = sum(bool(within_track_span(control_local[g][None], track_xy)[0]) for g in inlier_ids)
+                inside_gcps = sum(kfs.drove_past(control_local[g]) for g in inlier_ids)
                 shift_ok = cfg.gnss_shift_min_gcps > 0 and gcp_report["similarity"] is not None and inside_gcps >= cfg.gnss_shift_min_gcps
                 gcp_report["gnss_shift_estimated"] = shift_ok
                 gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(
@@ -779,22 +787,20 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             # check points, the RMSE is over those the train drove past: one ahead of the
             # last key frame is triangulated from a few distant, nearly collinear views.
             res = []
-            track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
             for gid in inlier_ids:
                 xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
                 if xyz is not None:
                     d = xyz - control_local[gid]
-                    inside = bool(within_track_span(control_local[gid][None], track)[0])
+                    inside = kfs.drove_past(control_local[gid])
                     if inside:
                         res.append(d)
                     gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px), "inside": inside}
             gcp_rmse = _rms(np.asarray(res)) if res else math.nan
-            track = kfs.local[np.all(np.isfinite(kfs.local), axis=1)]
             for gid in sorted(g for g in control_local if kind.get(g) == "check"):
                 xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
                 if xyz is not None:
                     d = xyz - control_local[gid]
-                    inside = bool(within_track_span(control_local[gid][None], track)[0])
+                    inside = kfs.drove_past(control_local[gid])
                     check_rows.append((gid, float(d[0]), float(d[1]), float(d[2]), inside))
             gcp_report["seconds"] = round(time.time() - t0, 3)
         # The accuracy of the mapped corridor: check points the train drove past.

@@ -359,19 +359,49 @@ def _print_reports(reports: list, project: object | None = None) -> None:
     out.print(table)
 
 
+SchedulerOption = Annotated[
+    str,
+    typer.Option(
+        "--scheduler",
+        help="Where the chunks of a long corridor are mapped: serial (in this process), local (a Dask cluster on this machine), or a Dask scheduler's address tcp://HOST:8786.",
+    ),
+]
+WorkersOption = Annotated[
+    Optional[int], typer.Option("--workers", help="Worker processes of --scheduler local (default: one per chunks.threads CPU cores).")
+]
+
+
+@app.command()
+def chunks(
+    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    scheduler: SchedulerOption = "local",
+    workers: WorkersOption = None,
+    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+) -> None:
+    """Cut a long corridor into overlapping chunks and map each (key frames to rails), on a Dask cluster or serially."""
+    from railsight.scheduling import Scheduler, use_scheduler
+
+    with use_scheduler(Scheduler.parse(scheduler, workers)):
+        _run_one_stage("chunks", project, force)
+
+
 @app.command()
 def run(
     project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
     from_stage: Annotated[Optional[str], typer.Option("--from", help="First stage to run.")] = None,
     until_stage: Annotated[Optional[str], typer.Option("--until", help="Last stage to run.")] = None,
     force: Annotated[bool, typer.Option(help="Rerun the selected stages even if up to date.")] = False,
+    scheduler: SchedulerOption = "local",
+    workers: WorkersOption = None,
 ) -> None:
     """Run the pipeline's stages in order, skipping those whose inputs and settings are unchanged."""
     from railsight.pipeline import run_pipeline
     from railsight.project import open_project
+    from railsight.scheduling import Scheduler, use_scheduler
 
+    choice = Scheduler.parse(scheduler, workers)
     proj = open_project(project)
-    with _progress_bar() as bar:
+    with use_scheduler(choice), _progress_bar() as bar:
         reports = run_pipeline(
             proj, from_stage, until_stage, force, progress_for=lambda st: RichStageProgress(bar, st.name)
         )

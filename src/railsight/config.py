@@ -218,6 +218,25 @@ class ReconstructSettings(_Section):
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
 
 
+class ChunksSettings(_Section):
+    """``chunks``: mapping a long corridor in overlapping pieces, each on its own worker."""
+
+    length_m: float = Field(
+        200.0, gt=0, description="longest chunk along the line (m); a corridor that fits in one is mapped whole, without chunks"
+    )
+    overlap_m: float = Field(
+        20.0, ge=5.0,
+        description="overlap of neighbouring chunks (m); the seam is cut in its middle, where both chunks see the ground well (the camera is blind for a few metres ahead)",
+    )
+    threads: int = Field(
+        1, ge=1, le=64,
+        description="CPU threads of one chunk's task (SfM, ortho, detect); results repeat bit for bit only with the same value",
+    )
+    core_half_width_m: float = Field(
+        30.0, gt=0, description="half width across the track of the region each chunk owns in the merge (m); keep it below the sharpest curve radius"
+    )
+
+
 class EvaluateSettings(_Section):
     """Accuracy against the survey and, for a simulated campaign, the exact truth."""
 
@@ -389,16 +408,17 @@ class Settings(_Section):
     reconstruct: ReconstructSettings = Field(default_factory=ReconstructSettings)
     ortho: OrthoSettings = Field(default_factory=OrthoSettings)
     detect: DetectSettings = Field(default_factory=DetectSettings)
+    chunks: ChunksSettings = Field(default_factory=ChunksSettings)
     evaluate: EvaluateSettings = Field(default_factory=EvaluateSettings)
     report: ReportSettings = Field(default_factory=ReportSettings)
 
-    def section_hash(self, name: str) -> str:
-        """Hash of what a stage's results depend on: its section, ``project`` and ``inputs``.
+    def section_hash(self, name: str, *more: str) -> str:
+        """Hash of what a stage's results depend on: its section(s), ``project`` and ``inputs``.
 
         ``inputs`` is included because stages read its values (lever arm,
         board, target description), not only the files it names.
         """
-        payload = {key: getattr(self, key).model_dump(mode="json") for key in ("project", "inputs", name)}
+        payload = {key: getattr(self, key).model_dump(mode="json") for key in ("project", "inputs", name, *more)}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -24,7 +24,7 @@ from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
 log = logging.getLogger(__name__)
 
 #: Stage modules in pipeline order; later issues append theirs.
-STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "keyframes", "reconstruct", "ortho", "detect", "evaluate", "report")
+STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "chunks", "keyframes", "reconstruct", "ortho", "detect", "evaluate", "report")
 
 
 class Progress(Protocol):
@@ -80,6 +80,9 @@ class Stage:
     reads
         The outputs of the ``after`` stages it reads (project-relative
         paths); only these are fingerprinted. Empty: all of their outputs.
+    sections
+        Further settings sections its results depend on (``chunks`` runs
+        the stages after it in every chunk).
     """
 
     name: str
@@ -90,6 +93,7 @@ class Stage:
     run: Callable[[Project, Settings, Progress], StageResult]
     applies: Callable[[Project, Settings], str | None] = lambda project, settings: None
     reads: tuple[str, ...] = ()
+    sections: tuple[str, ...] = ()
 
 
 def registered_stages() -> list[Stage]:
@@ -113,7 +117,7 @@ def stage_by_name(name: str) -> Stage:
 
 
 def _settings_hash(stage: Stage, settings: Settings) -> str:
-    return settings.section_hash(stage.section) if stage.section else settings.section_hash("project")
+    return settings.section_hash(stage.section or "project", *stage.sections)
 
 
 def _input_prints(stage: Stage, project: Project, settings: Settings, manifest: Manifest) -> dict[str, str]:
@@ -175,9 +179,14 @@ def run_stage(
 
     The manifest marks the stage ``running`` first, so an interrupted run is
     never mistaken for a finished one; a user error marks it ``failed`` and is
-    re-raised.
+    re-raised.  The project's lock is held throughout (one railsight process
+    per project).
     """
-    progress = progress or NullProgress()
+    with project.lock():
+        return _run_stage_locked(stage, project, settings, progress or NullProgress(), force)
+
+
+def _run_stage_locked(stage: Stage, project: Project, settings: Settings, progress: Progress, force: bool) -> StageReport:
     manifest = project.manifest()
     not_applicable = stage.applies(project, settings)
     if not_applicable:
@@ -245,7 +254,35 @@ def run_pipeline(
     """
     settings = project.settings()
     reports = []
-    for stage in select_stages(from_stage, until_stage):
-        progress = progress_for(stage) if progress_for else None
-        reports.append(run_stage(stage, project, settings, progress, force=force))
+    with project.lock():
+        for stage in select_stages(from_stage, until_stage):
+            progress = progress_for(stage) if progress_for else None
+            reports.append(run_stage(stage, project, settings, progress, force=force))
     return reports
+
+
+def adopt_outputs(stage: Stage, project: Project, settings: Settings, outputs: Sequence[Path], summary: dict[str, Any]) -> bool:
+    """Record ``outputs``, written by someone else, as ``stage``'s finished run in ``project``.
+
+    A chunk's ``ingest/`` is the campaign's ingest output cut to the chunk's
+    frames; recording it as done (with the fingerprints :func:`run_stage`
+    would record) lets the chunk's later stages run and skip as usual.
+
+    Returns
+    -------
+    bool
+        Whether the manifest changed (False when the same record was there).
+    """
+    manifest = project.manifest()
+    record = StageRecord(
+        "done", _settings_hash(stage, settings), _input_prints(stage, project, settings, manifest),
+        outputs=_relative_prints(project, outputs), summary=dict(summary),
+    )
+    old = manifest.get(stage.name)
+    if old is not None and (old.status, old.settings_hash, old.inputs, old.outputs, old.summary) == (
+        record.status, record.settings_hash, record.inputs, record.outputs, record.summary
+    ):
+        return False
+    record.started = time.time()
+    manifest.set(stage.name, record)
+    return True

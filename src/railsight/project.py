@@ -14,10 +14,16 @@ every change of a stage's record.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
+import re
+import shutil
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -27,6 +33,9 @@ from railsight.errors import ProjectError
 from railsight.io.atomic import write_json_atomic
 
 MANIFEST_FILENAME = "manifest.json"
+LOCK_FILENAME = ".railsight.lock"
+#: What ``railsight.io.atomic`` leaves behind when killed: ``.NAME.XXXXXXXX[.old.XXXXXXXX][suffix]``.
+_TEMPORARY = re.compile(r"^\.[^.][^/]*?\.(old\.)?[a-z0-9_]{8}(\.[A-Za-z0-9]+)?$")
 MANIFEST_VERSION = 1
 
 StageStatus = Literal["done", "failed", "running"]
@@ -158,6 +167,86 @@ class Project:
     def manifest(self) -> Manifest:
         """Read the manifest (empty if none yet)."""
         return Manifest(self.manifest_path)
+
+    @contextlib.contextmanager
+    def lock(self, wait: bool = False) -> Iterator[None]:
+        """Hold the project's lock: one railsight process at a time works on a project.
+
+        The lock is an ``flock`` on ``.railsight.lock``, so the system frees
+        it when its holder dies, even by SIGKILL.  It is re-entrant within a
+        process.  On first taking it, temporaries that a killed run left
+        behind (see :mod:`railsight.io.atomic`) are removed: no one else can
+        be writing them.
+
+        Parameters
+        ----------
+        wait
+            Wait for another holder to finish (else fail at once).
+
+        Raises
+        ------
+        ProjectError
+            The project is locked by another process and ``wait`` is false.
+        """
+        key = str(self.root)
+        with _LOCKS_GUARD:
+            held = _LOCKS.get(key)
+            if held is not None:
+                held[1] += 1
+        if held is not None:
+            try:
+                yield
+            finally:
+                with _LOCKS_GUARD:
+                    held[1] -= 1
+            return
+        path = self.root / LOCK_FILENAME
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                raise ProjectError(
+                    f"{self.root}: another railsight process (pid {holder}) is working on this project",
+                    hint="wait for it to finish, or stop it",
+                ) from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            entry = [fd, 1]
+            with _LOCKS_GUARD:
+                _LOCKS[key] = entry
+            try:
+                sweep_temporaries(self.root)
+                yield
+            finally:
+                with _LOCKS_GUARD:
+                    _LOCKS.pop(key, None)
+        finally:
+            os.close(fd)  # releases the flock
+
+
+#: Locks this process holds: project root -> [fd, depth].
+_LOCKS: dict[str, list[int]] = {}
+_LOCKS_GUARD = threading.Lock()
+
+
+def sweep_temporaries(folder: Path) -> list[Path]:
+    """Remove the temporary files and folders a killed run left in ``folder`` (not below it).
+
+    Only names that :mod:`railsight.io.atomic` makes are touched.  Call it
+    while holding the folder's project lock.
+    """
+    removed = []
+    for entry in folder.iterdir() if folder.is_dir() else ():
+        if entry.name in (LOCK_FILENAME,) or not _TEMPORARY.match(entry.name):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        removed.append(entry)
+    return removed
 
 
 def open_project(root: str | os.PathLike[str]) -> Project:

@@ -639,6 +639,14 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
 
 
+def _applies(project: Project, settings: Settings) -> str | None:
+    from railsight.stages.chunks import chunk_plan
+
+    if chunk_plan(project, settings) is not None:
+        return "the corridor is mapped in chunks: key frames are chosen per chunk (chunks/)"
+    return None
+
+
 STAGE = Stage(
     name="keyframes",
     folder="keyframes",
@@ -649,4 +657,5 @@ STAGE = Stage(
     reads=("calibration/camera.json", "ingest/frames.csv"),
     inputs=_inputs,
     run=run,
+    applies=_applies,
 )

@@ -1,0 +1,516 @@
+"""The ``chunks`` stage: a long corridor mapped in overlapping chunks, one task per chunk.
+
+When ingest's camera path is longer than ``chunks.length_m``, the campaign
+is cut along the line (:mod:`railsight.core.chunking`) into chunks of at
+most that length overlapping by ``chunks.overlap_m``, and each chunk is
+mapped on its own: keyframes, reconstruct, ortho and detect run in a small
+railsight project per chunk, ``chunks/c0000/`` ..., as tasks on the chosen
+scheduler (:mod:`railsight.scheduling`: serial, a local Dask cluster, or a
+remote one).  The project's own ``reconstruct``, ``ortho`` and ``detect``
+stages then merge the chunks (check points, a mosaic COG, rails joined
+across the seams); its ``keyframes`` stage does not apply.  A corridor that
+fits in one chunk is mapped whole, and this stage does not apply.
+
+Writes into ``chunks/``:
+
+``plan.json``
+    The settings used and every chunk: kind (``track``, or ``no_gnss`` for
+    frames without a GNSS position, which are reported and not mapped),
+    frames, video, chainage from/to, the cut lines of its core.
+``cores.gpkg``
+    Layer ``cores``: the polygon each chunk owns in the merge (neighbours
+    share their cut line), with ``chunk``, ``from_m``, ``to_m``; layer
+    ``path``: the camera path the chainage is measured along.
+``summary.json``
+    Per chunk its outcome (``done``, ``failed`` with the reason,
+    ``not_mapped``) and the fingerprints of its products.
+``c0000/`` ...
+    The chunk projects: ``railsight.yaml`` (the project's settings, paths
+    made relative to the chunk, the campaign's lens, ``chunks.threads``
+    threads), ``chunk.json``, ``ingest/`` (frames.csv cut to the chunk's
+    frames, the campaign's ingest.json), ``manifest.json`` and the stage
+    folders.
+
+Resuming: a chunk's stages are recorded in its own manifest as they finish,
+so a rerun after a crash (or after one chunk failed) does only what is not
+done.  A chunk task holds its chunk's project lock while it works; a worker
+left over from a killed run therefore finishes, or dies, before a new task
+touches the chunk.  A chunk that fails for a reason in its data (a
+``RailsightError``: too few key frames, no GNSS, ...) is reported here and
+in the warnings, and the others complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from railsight.config import Settings, settings_to_yaml
+from railsight.core.chunking import CampaignPath, ChunkSpan, campaign_path, core_polygons, plan_chunks
+from railsight.errors import InputError, ProcessingError, RailsightError
+from railsight.io.atomic import write_bytes_atomic, write_json_atomic
+from railsight.io.gpkg import line_layer, write_gpkg
+from railsight.pipeline import Progress, Stage, StageResult, adopt_outputs, run_pipeline, stage_by_name
+from railsight.project import Project, open_project, sweep_temporaries
+from railsight.scheduling import TaskFailure, current_scheduler, map_tasks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CHUNK_STAGES", "ChunkOutcome", "ChunkTask", "STAGE", "chunk_plan", "chunk_results", "read_cores", "run_chunk"]
+
+FRAMES = "ingest/frames.csv"
+INGEST_JSON = "ingest/ingest.json"
+PLAN = "chunks/plan.json"
+CORES = "chunks/cores.gpkg"
+SUMMARY = "chunks/summary.json"
+#: What marks a chunk project (the chunk's place in its campaign).
+CHUNK_JSON = "chunk.json"
+#: The stages run in every chunk, in order.
+CHUNK_STAGES = ("keyframes", "reconstruct", "ortho", "detect")
+#: Products of a chunk that the merge reads (chunk-relative).
+CHUNK_PRODUCTS = {
+    "reconstruct": ("reconstruction/summary.json", "reconstruction/checkpoints.csv"),
+    "ortho": ("ortho/ortho.tif", "ortho/dsm.tif"),
+    "detect": ("detect/rails.gpkg",),
+}
+_CHUNK_DIR = re.compile(r"^c\d{4,}$")
+
+
+# --------------------------------------------------------------------------- the plan
+
+
+@dataclass(frozen=True)
+class _Frames:
+    frame: NDArray[np.int64]
+    video: NDArray[np.int64]
+    e: NDArray[np.float64]
+    n: NDArray[np.float64]
+    gnss_ok: NDArray[np.bool_]
+    video_time_s: NDArray[np.float64]
+
+
+def _read_frames(path: Path) -> _Frames:
+    import csv
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such file", hint="run 'railsight ingest' first")
+    cols: dict[str, list[str]] = {k: [] for k in ("frame", "video", "e", "n", "gnss_ok", "video_time_s")}
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in ("frame", "e", "n") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise InputError(f"{path}: missing column(s) {', '.join(missing)}", hint="rerun 'railsight ingest'")
+        for row in reader:
+            for k in cols:
+                cols[k].append(row.get(k) or "")
+
+    def num(values: list[str]) -> NDArray[np.float64]:
+        return np.array([float(v) if v else np.nan for v in values], dtype=np.float64)
+
+    try:
+        return _Frames(
+            np.array([int(v) for v in cols["frame"]], dtype=np.int64),
+            np.array([int(v) if v else 0 for v in cols["video"]], dtype=np.int64),
+            num(cols["e"]), num(cols["n"]),
+            np.array([v.strip().lower() != "false" for v in cols["gnss_ok"]], dtype=bool),
+            num(cols["video_time_s"]),
+        )
+    except ValueError as exc:
+        raise InputError(f"{path}: not a frames table ({exc})", hint="rerun 'railsight ingest'") from None
+
+
+@dataclass(frozen=True)
+class ChunkPlan:
+    """The chunks of a project and the path their chainage runs along."""
+
+    chunks: list[ChunkSpan]
+    path: CampaignPath
+    rows: list[tuple[int, int]]  # per chunk, its first and last row in frames.csv
+    video_time_s: list[tuple[float, float]]
+
+    @property
+    def mapped(self) -> list[ChunkSpan]:
+        """The chunks that have positions (to be mapped)."""
+        return [c for c in self.chunks if c.kind == "track"]
+
+
+_PLAN_CACHE: dict[tuple[str, int, int, float, float], ChunkPlan | None] = {}
+
+
+def chunk_plan(project: Project, settings: Settings) -> ChunkPlan | None:
+    """The project's chunks, or None when it is mapped whole (or ingest has not run).
+
+    A project is chunked when its camera path needs more than one chunk of
+    ``chunks.length_m``.
+    """
+    path = project.root / FRAMES
+    if not path.is_file() or (project.root / CHUNK_JSON).is_file():
+        return None  # no positions yet, or a chunk itself (never cut again)
+    st = path.stat()
+    cfg = settings.chunks
+    key = (str(path), st.st_mtime_ns, st.st_size, cfg.length_m, cfg.overlap_m)
+    if key in _PLAN_CACHE:
+        return _PLAN_CACHE[key]
+    frames = _read_frames(path)
+    plan: ChunkPlan | None = None
+    try:
+        cpath, chainage = campaign_path(frames.e, frames.n)
+    except ValueError:
+        cpath = None
+    if cpath is not None:
+        spans = plan_chunks(frames.frame, frames.video, chainage, frames.gnss_ok, cfg.length_m, cfg.overlap_m)
+        if sum(c.kind == "track" for c in spans) > 1:
+            row_of = {int(f): i for i, f in enumerate(frames.frame)}
+            rows = [(row_of[c.first_frame], row_of[c.last_frame]) for c in spans]
+            times = [(float(frames.video_time_s[a]), float(frames.video_time_s[b])) for a, b in rows]
+            plan = ChunkPlan(spans, cpath, rows, times)
+    _PLAN_CACHE.clear()
+    _PLAN_CACHE[key] = plan
+    return plan
+
+
+def read_cores(project: Project, crs: str) -> tuple[list[Any], NDArray[np.float64]]:
+    """The chunk cores (shapely polygons, in chunk order, None for unmapped chunks) and the camera path.
+
+    Raises
+    ------
+    ProjectError
+        The chunks stage has not written ``cores.gpkg``.
+    """
+    from railsight.errors import ProjectError
+    from railsight.io.layers import read_layer
+
+    path = project.root / CORES
+    if not path.is_file():
+        raise ProjectError(f"{path}: missing", hint=f"run 'railsight chunks {project.root}'")
+    layer = read_layer(path, "cores", crs)
+    plan = json.loads((project.root / PLAN).read_text(encoding="utf-8"))
+    cores: list[Any] = [None] * len(plan["chunks"])
+    for geom, idx in zip(layer.geometries, layer.attributes["chunk"], strict=True):
+        cores[int(idx)] = geom
+    line = read_layer(path, "path", crs).geometries[0]
+    return cores, np.asarray(line.coords, dtype=np.float64)[:, :2]
+
+
+# --------------------------------------------------------------------------- one chunk (runs on a worker)
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """Everything a worker needs to map one chunk (picklable)."""
+
+    root: str
+    index: int
+    name: str
+    files: dict[str, bytes]
+    ingest_summary: dict[str, Any]
+    threads: int
+
+
+ChunkStatus = Literal["done", "failed", "not_mapped"]
+
+
+@dataclass
+class ChunkOutcome:
+    """How a chunk fared: the part of it that does not depend on where or when it ran."""
+
+    index: int
+    name: str
+    status: ChunkStatus
+    message: str = ""
+    exit_code: int | None = None
+    products: dict[str, str] = field(default_factory=dict)
+    # Where and how it ran: for the manifest, not for summary.json.
+    ran: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+    pid: int = 0
+
+
+def _write_if_changed(path: Path, data: bytes) -> bool:
+    if path.is_file() and path.read_bytes() == data:
+        return False
+    write_bytes_atomic(path, data)
+    return True
+
+
+def run_chunk(task: ChunkTask) -> ChunkOutcome:
+    """Map one chunk: write its project files (if changed) and run its stages, resuming what is done.
+
+    Runs on a worker.  A ``RailsightError`` (a reason in the data or the
+    settings) becomes a ``failed`` outcome; anything else raises (a bug).
+    """
+    started = time.time()
+    root = Path(task.root)
+    root.mkdir(parents=True, exist_ok=True)
+    project = Project(root.resolve())
+    try:
+        import cv2
+
+        cv2.setNumThreads(task.threads)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+    with project.lock(wait=True):
+        for rel, data in task.files.items():
+            _write_if_changed(root / rel, data)
+        chunk = open_project(root)
+        settings = chunk.settings()
+        adopt_outputs(stage_by_name("ingest"), chunk, settings, [root / "ingest"], task.ingest_summary)
+        try:
+            reports = run_pipeline(chunk, from_stage=CHUNK_STAGES[0], until_stage=CHUNK_STAGES[-1])
+        except RailsightError as exc:
+            manifest = chunk.manifest()
+            stage = next((s for s in CHUNK_STAGES if (r := manifest.get(s)) is not None and r.status == "failed"), "")
+            return ChunkOutcome(
+                task.index, task.name, "failed", f"{stage + ': ' if stage else ''}{exc}", exc.exit_code,
+                seconds=time.time() - started, pid=os.getpid(),
+            )
+        manifest = chunk.manifest()
+        products: dict[str, str] = {}
+        for stage, files in CHUNK_PRODUCTS.items():
+            rec = manifest.get(stage)
+            # Folder outputs are fingerprinted file by file, under project-relative names.
+            products.update({rel: rec.outputs[rel] for rel in files if rec is not None and rel in rec.outputs})
+        status: ChunkStatus = "done"
+        message = ""
+        not_applicable = [r for r in reports if r.outcome == "not applicable"]
+        if not_applicable:
+            status, message = "failed", "; ".join(f"{r.name}: {r.reason}" for r in not_applicable)
+        return ChunkOutcome(
+            task.index, task.name, status, message, None, products,
+            {r.name: r.outcome for r in reports}, time.time() - started, os.getpid(),
+        )
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def _relative(project: Project, value: str | None, chunk_root: Path) -> str | None:
+    if not value:
+        return value
+    return os.path.relpath(project.resolve(value), chunk_root)
+
+
+def chunk_settings(project: Project, settings: Settings, chunk_root: Path) -> Settings:
+    """The settings of a chunk project: the project's, with paths seen from the chunk and pinned threads."""
+    from railsight.stages.keyframes import camera_path
+
+    data = settings.model_dump(mode="json")
+    inputs = data["inputs"]
+    for key in ("video", "gnss"):
+        inputs[key] = [_relative(project, v, chunk_root) for v in inputs[key]]
+    for key in ("gcps", "gcp_list", "survey", "campaign"):
+        inputs[key] = _relative(project, inputs[key], chunk_root)
+    camera = camera_path(project, settings)
+    inputs["camera"] = os.path.relpath(camera, chunk_root) if camera is not None else None
+    inputs["calibration_images"] = []  # the campaign's lens is calibrated once
+    data["detect"]["training"] = _relative(project, data["detect"]["training"], chunk_root)
+    data["evaluate"]["truth"] = _relative(project, data["evaluate"]["truth"], chunk_root)
+    threads = settings.chunks.threads
+    # A chunk's results must not depend on the machine it ran on: fixed threads.
+    data["reconstruct"]["num_threads"] = threads
+    data["ortho"]["workers"] = threads
+    data["detect"]["workers"] = threads
+    return Settings.model_validate(data)
+
+
+def _plan_json(plan: ChunkPlan, settings: Settings, videos: list[str]) -> dict[str, Any]:
+    out = []
+    for c, (t0, t1) in zip(plan.chunks, plan.video_time_s, strict=True):
+        d = asdict(c)
+        d["name"] = c.name
+        d["frames"] = c.frames
+        d["video_path"] = videos[c.video] if c.video < len(videos) else None
+        d["video_time_s"] = [round(t0, 4), round(t1, 4)]
+        for k in ("start_m", "end_m", "cut_before_m", "cut_after_m"):
+            v = d[k]
+            d[k] = None if v is None or not np.isfinite(v) else round(float(v), 3)
+        out.append(d)
+    return {
+        "settings": settings.chunks.model_dump(mode="json"),
+        "path_length_m": round(plan.path.length_m, 3),
+        "chunks": out,
+    }
+
+
+def _write_cores(project: Project, plan: ChunkPlan, settings: Settings) -> Any:
+    from railsight.io.gpkg import Layer
+
+    cfg = settings.chunks
+    polys = core_polygons(plan.path, plan.chunks, cfg.core_half_width_m, extend_m=cfg.core_half_width_m + settings.ortho.max_range_m)
+    mapped = [(c, p) for c, p in zip(plan.chunks, polys, strict=True) if p is not None]
+    cores = Layer(
+        "cores", [p for _, p in mapped],
+        {
+            "chunk": np.array([c.index for c, _ in mapped], dtype=np.int64),
+            "name": np.array([c.name for c, _ in mapped], dtype=object),
+            "from_m": np.array([c.start_m for c, _ in mapped], dtype=np.float64),
+            "to_m": np.array([c.end_m for c, _ in mapped], dtype=np.float64),
+        },
+    )
+    cores.geometry_type = "Polygon"
+    path = plan.path.decimated(0.5)
+    path_layer = line_layer("path", [path.xy], {"length_m": np.array([path.length_m])})
+    path_layer.geometry_type = "LineString"
+    write_gpkg(project.root / CORES, [cores, path_layer], settings.project.crs)
+    return polys
+
+
+def _tasks(project: Project, settings: Settings, plan: ChunkPlan) -> list[ChunkTask]:
+    frames_lines = (project.root / FRAMES).read_bytes().splitlines(keepends=True)
+    header, rows = frames_lines[0], frames_lines[1:]
+    ingest_json = (project.root / INGEST_JSON).read_bytes() if (project.root / INGEST_JSON).is_file() else b"{}\n"
+    tasks = []
+    for c, (r0, r1) in zip(plan.chunks, plan.rows, strict=True):
+        if c.kind != "track":
+            continue
+        root = project.stage_dir("chunks") / c.name
+        cs = chunk_settings(project, settings, root)
+        meta = {"campaign": os.path.relpath(project.root, root), **{k: v for k, v in asdict(c).items()}}
+        files = {
+            "railsight.yaml": settings_to_yaml(cs).encode(),
+            CHUNK_JSON: (json.dumps(meta, indent=2) + "\n").encode(),
+            FRAMES: b"".join([header, *rows[r0 : r1 + 1]]),
+            INGEST_JSON: ingest_json,
+        }
+        summary = {"slice_of": os.path.relpath(project.root / "ingest", root), "frames": [c.first_frame, c.last_frame]}
+        tasks.append(ChunkTask(str(root), c.index, c.name, files, summary, settings.chunks.threads))
+    return tasks
+
+
+def _outcome(result: ChunkOutcome | TaskFailure, task: ChunkTask) -> ChunkOutcome:
+    if isinstance(result, TaskFailure):
+        return ChunkOutcome(task.index, task.name, "failed", f"internal error: {result.error}")
+    return result
+
+
+def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
+    """Plan the chunks, map each on the current scheduler, and write ``chunks/``.
+
+    Raises
+    ------
+    ProcessingError
+        No chunk could be mapped.
+    """
+    plan = chunk_plan(project, settings)
+    if plan is None:  # applies() said otherwise; the frames changed meanwhile
+        raise ProcessingError("the corridor fits in one chunk now", hint="rerun 'railsight run'")
+    folder = project.stage_dir("chunks")
+    folder.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(folder)
+    videos = [str(project.resolve(v)) for v in settings.inputs.video]
+    write_json_atomic(project.root / PLAN, _plan_json(plan, settings, videos))
+    _write_cores(project, plan, settings)
+    names = {c.name for c in plan.mapped}
+    for entry in folder.iterdir():
+        if entry.is_dir() and _CHUNK_DIR.match(entry.name) and entry.name not in names:
+            shutil.rmtree(entry)  # a chunk of an earlier plan
+        elif entry.name.endswith(".lock") and entry.stem not in names:
+            entry.unlink(missing_ok=True)
+    tasks = _tasks(project, settings, plan)
+    scheduler = current_scheduler()
+    log.info("chunks: %d to map (%d not mapped) on %s", len(tasks), len(plan.chunks) - len(tasks), scheduler.describe())
+    progress.start(float(len(tasks)), f"{len(tasks)} chunks on {scheduler.describe()}")
+    by_index: dict[int, ChunkOutcome] = {}
+
+    def done(i: int, result: ChunkOutcome | TaskFailure) -> None:
+        by_index[tasks[i].index] = _outcome(result, tasks[i])
+        progress.advance(1.0)
+
+    map_tasks(run_chunk, tasks, threads_per_task=settings.chunks.threads, on_result=done)
+    outcomes: list[ChunkOutcome] = []
+    warnings: list[str] = []
+    for c, (t0, t1) in zip(plan.chunks, plan.video_time_s, strict=True):
+        where = f"frames {c.first_frame}-{c.last_frame} ({t0:.1f}-{t1:.1f} s of video {c.video})"
+        if c.kind != "track":
+            outcomes.append(ChunkOutcome(c.index, c.name, "not_mapped", f"{where}: no GNSS position; not mapped"))
+        else:
+            o = by_index[c.index]
+            if o.status == "failed":
+                o.message = f"{where}: {o.message}"
+            outcomes.append(o)
+    for o in outcomes:
+        if o.status != "done":
+            warnings.append(f"chunk {o.name}: {o.message}")
+    summary_json = {
+        "chunks": [
+            {"index": o.index, "name": o.name, "status": o.status, "message": o.message, "exit_code": o.exit_code, "products": o.products}
+            for o in outcomes
+        ],
+        "mapped": sum(o.status == "done" for o in outcomes),
+        "failed": sum(o.status == "failed" for o in outcomes),
+        "not_mapped": sum(o.status == "not_mapped" for o in outcomes),
+    }
+    write_json_atomic(project.root / SUMMARY, summary_json)
+    if summary_json["mapped"] == 0:
+        raise ProcessingError(
+            f"no chunk could be mapped ({len(outcomes)} chunks; see {project.root / SUMMARY})",
+            hint="the first reason: " + next((o.message for o in outcomes if o.message), "unknown"),
+        )
+    summary = {
+        "chunks": len(outcomes), "mapped": summary_json["mapped"], "failed": summary_json["failed"],
+        "not_mapped": summary_json["not_mapped"], "scheduler": scheduler.describe(),
+        "chunk_seconds": {o.name: round(o.seconds, 2) for o in outcomes if o.seconds},
+        "chunk_stages": {o.name: o.ran for o in outcomes if o.ran},
+    }
+    return StageResult(outputs=[project.root / PLAN, project.root / CORES, project.root / SUMMARY], warnings=warnings, summary=summary)
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """A mapped chunk as the merging stages see it."""
+
+    index: int
+    name: str
+    root: Path
+    status: ChunkStatus
+    message: str
+
+
+def chunk_results(project: Project) -> list[ChunkResult]:
+    """The chunks of ``chunks/summary.json`` in order (empty when the stage has not run)."""
+    path = project.root / SUMMARY
+    if not path.is_file():
+        return []
+    data = json.loads(path.read_text(encoding="utf-8"))
+    return [
+        ChunkResult(int(c["index"]), str(c["name"]), project.stage_dir("chunks") / str(c["name"]), c["status"], str(c.get("message", "")))
+        for c in data["chunks"]
+    ]
+
+
+def _inputs(project: Project, settings: Settings) -> list[Path]:
+    paths: list[Path] = []
+    for name in CHUNK_STAGES:
+        paths.extend(stage_by_name(name).inputs(project, settings))
+    return list(dict.fromkeys(paths))
+
+
+def _applies(project: Project, settings: Settings) -> str | None:
+    if not (project.root / FRAMES).is_file():
+        return "no ingest/frames.csv (no GNSS, or ingest not run): the video is mapped whole"
+    if chunk_plan(project, settings) is None:
+        return f"the corridor fits in one chunk (chunks.length_m {settings.chunks.length_m:g} m): mapped whole"
+    return None
+
+
+STAGE = Stage(
+    name="chunks",
+    folder="chunks",
+    section="chunks",
+    after=("calibrate", "ingest"),
+    reads=("calibration/camera.json", FRAMES, INGEST_JSON),
+    inputs=_inputs,
+    run=run,
+    applies=_applies,
+    sections=CHUNK_STAGES,
+)

@@ -283,6 +283,9 @@ class OrthoSettings(_Section):
     max_cached_images: int = Field(24, ge=2, description="decoded key frames held in memory at most (a tile needs about ten)")
     workers: int = Field(0, ge=0, description="threads rendering tiles (0: one per CPU core)")
     quicklook_px: int = Field(1600, ge=100, description="longest side of quicklook.png (px)")
+    seam_tolerance_m: float = Field(
+        0.05, gt=0, description="chunked runs: neighbouring chunks whose orthos are shifted, or DSMs differ, by more than this at their seam give a warning (m)"
+    )
 
 
 #: Gauge tolerance table, EN 13848-5 style: per line-speed band (up to ``max_speed_kph``),

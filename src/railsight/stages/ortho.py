@@ -64,6 +64,7 @@ import math
 import os
 import time
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,7 +93,7 @@ from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DSM_NODATA", "STAGE", "require_reconstruction", "run", "with_gsd"]
+__all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "run", "with_gsd"]
 
 #: Nodata value of dsm.tif.
 DSM_NODATA = -9999.0
@@ -619,3 +620,289 @@ STAGE = Stage(
     run=run,
     applies=_applies,
 )
+
+
+# --------------------------------------------------------------------------- chunked runs: the mosaic
+
+
+@dataclass
+class _Chunk:
+    index: int
+    ortho: Path
+    dsm: Path | None
+    col: int = 0  # offset in the mosaic grid
+    row: int = 0
+    width: int = 0
+    height: int = 0
+    dsm_nodata: float = DSM_NODATA
+    ortho_px: int = 0
+    dsm_px: int = 0
+
+
+def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[list[_Chunk], str, Any]:
+    """The chunks whose ortho exists, checked to share one CRS, band layout and pixel grid."""
+    from railsight.core.mosaic import align_grids
+    from railsight.io.rasters import raster_meta
+
+    chunks: list[_Chunk] = []
+    metas = []
+    for i, path in enumerate(chunk_orthos):
+        path = Path(path)
+        if not path.is_file():
+            warnings.append(f"{path}: missing (the chunk failed?); its core is filled from its neighbours where they have data")
+            continue
+        meta = raster_meta(path)
+        if meta.count != 4 or meta.dtype != "uint8":
+            raise InputError(f"{path}: {meta.count} band(s) of {meta.dtype}; a chunk ortho is RGBA uint8", hint="rerun the chunk's ortho stage")
+        dsm_path: Path | None = path.with_name("dsm.tif")
+        nodata = DSM_NODATA
+        if not dsm_path.is_file():
+            warnings.append(f"{dsm_path}: missing; the mosaic's DSM takes this chunk's core from its neighbours")
+            dsm_path = None
+        else:
+            dmeta = raster_meta(dsm_path)
+            if dmeta.count != 1 or (dmeta.width, dmeta.height) != (meta.width, meta.height) or dmeta.transform != meta.transform:
+                raise InputError(f"{dsm_path}: not one band on the grid of {path}", hint="rerun the chunk's ortho stage")
+            nodata = DSM_NODATA if dmeta.nodata is None else dmeta.nodata
+        if metas and meta.crs_wkt != metas[0].crs_wkt:
+            from pyproj import CRS
+
+            if meta.crs_wkt is None or metas[0].crs_wkt is None or CRS.from_wkt(meta.crs_wkt) != CRS.from_wkt(metas[0].crs_wkt):
+                raise ProcessingError(
+                    f"{path}: CRS {meta.crs}, but {metas[0].path} is in {metas[0].crs}; chunks must share the project CRS",
+                    hint="rerun the chunks with one project.crs",
+                )
+        metas.append(meta)
+        chunks.append(_Chunk(i, path, dsm_path, dsm_nodata=nodata, width=meta.width, height=meta.height))
+    if not chunks:
+        raise ProcessingError("no chunk has an ortho.tif; nothing to mosaic", hint="check the chunks' logs: every chunk's ortho failed")
+    if metas[0].crs is None:
+        raise InputError(f"{metas[0].path}: has no CRS", hint="rerun the chunk's ortho stage")
+    grid, offsets = align_grids([str(m.path) for m in metas], [m.transform for m in metas], [(m.width, m.height) for m in metas])
+    for c, (col, row) in zip(chunks, offsets, strict=True):
+        c.col, c.row = col, row
+    return chunks, metas[0].crs, grid
+
+
+def _overlaps(a: _Chunk, b: _Chunk) -> tuple[int, int, int, int] | None:
+    """The intersection ``(col, row, w, h)`` of two chunks' rasters in the mosaic grid, or None."""
+    c0, r0 = max(a.col, b.col), max(a.row, b.row)
+    c1, r1 = min(a.col + a.width, b.col + b.width), min(a.row + a.height, b.row + b.height)
+    return (c0, r0, c1 - c0, r1 - r0) if c1 > c0 and r1 > r0 else None
+
+
+#: Longest side of the window a seam is measured on (px): a few metres of track are plenty.
+SEAM_WINDOW_PX = 1024
+
+
+def _seam(a: _Chunk, b: _Chunk, grid: Any, reader: Any) -> dict[str, Any]:
+    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_check`) on their common area."""
+    from railsight.core.mosaic import seam_check
+
+    out: dict[str, Any] = {"chunks": [a.index, b.index], "window": None}
+    win = _overlaps(a, b)
+    if win is None:
+        return out | seam_check(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool), grid.gsd).as_dict()
+    col, row, w, h = win
+    # Where both have data, found on a decimated read (the overviews), then measured at full resolution.
+    f = max(1, math.ceil(max(w, h) / SEAM_WINDOW_PX))
+    if f > 1:
+        shape = (max(1, h // f), max(1, w // f))
+        ca = reader.read(a.ortho, col - a.col, row - a.row, shape[1] * f, shape[0] * f, out_shape=shape)[3] > 0
+        cb = reader.read(b.ortho, col - b.col, row - b.row, shape[1] * f, shape[0] * f, out_shape=shape)[3] > 0
+        both = np.argwhere(ca & cb)
+        if len(both):
+            (i0, j0), (i1, j1) = both.min(axis=0), both.max(axis=0)
+            ci, cj = both.mean(axis=0)
+            # The bounding box of the common area, cut down around its centre to the window size.
+            r_lo, r_hi = (i0 - 1) * f, (i1 + 2) * f
+            c_lo, c_hi = (j0 - 1) * f, (j1 + 2) * f
+            half = SEAM_WINDOW_PX // 2
+            r_lo, r_hi = max(r_lo, int(ci * f) - half), min(r_hi, int(ci * f) + half)
+            c_lo, c_hi = max(c_lo, int(cj * f) - half), min(c_hi, int(cj * f) + half)
+            r_lo, c_lo = max(0, r_lo), max(0, c_lo)
+            r_hi, c_hi = min(h, r_hi), min(w, c_hi)
+            col, row, w, h = col + c_lo, row + r_lo, c_hi - c_lo, r_hi - r_lo
+    out["window"] = [int(col), int(row), int(w), int(h)]
+    ra = reader.read(a.ortho, col - a.col, row - a.row, w, h)
+    rb = reader.read(b.ortho, col - b.col, row - b.row, w, h)
+    valid = (ra[3] > 0) & (rb[3] > 0)
+    grey_a = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(ra[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
+    grey_b = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rb[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
+    da = db = dv = None
+    if a.dsm is not None and b.dsm is not None:
+        da = reader.read(a.dsm, col - a.col, row - a.row, w, h, fill=a.dsm_nodata)[0]
+        db = reader.read(b.dsm, col - b.col, row - b.row, w, h, fill=b.dsm_nodata)[0]
+        dv = (da != a.dsm_nodata) & (db != b.dsm_nodata) & np.isfinite(da) & np.isfinite(db)
+    return out | seam_check(grey_a, grey_b, valid, grid.gsd, da, db, dv).as_dict()
+
+
+def mosaic_chunks(
+    chunk_orthos: Sequence[Path], cores: Sequence[Any], out_dir: Path, settings: Settings,
+) -> tuple[list[Path], list[str], dict[str, Any]]:
+    """Mosaic the chunks' orthos and DSMs into one ``ortho.tif`` + ``dsm.tif`` in ``out_dir``, tile by tile.
+
+    Each mosaic pixel takes the value of the chunk whose core holds its centre
+    where that chunk has data, else of the neighbour (nearest core first) that
+    has, else no data (:func:`railsight.core.mosaic.select_sources`); pixels
+    outside every core are no data.  The chunks must share one pixel grid
+    (same CRS and GSD, cell edges in phase): no resampling.  For each pair of
+    neighbouring chunks the seam check measures their shift and DSM height
+    difference where both have data.
+
+    Memory stays flat: only the windows of the chunks whose rasters meet the
+    tile being written are read, at most a few files are open at once, and the
+    two COGs are written block by block (:class:`railsight.io.cog.CogWriter`).
+
+    Parameters
+    ----------
+    chunk_orthos
+        Each chunk's ``ortho.tif`` (its ``dsm.tif`` beside it), in travel order;
+        a missing file (the chunk failed) is skipped with a warning.
+    cores
+        The chunks' core polygons (shapely, project CRS), same order.
+    out_dir
+        Folder to write (replaced atomically): ``ortho.tif``, ``dsm.tif``,
+        ``quicklook.png``, ``ortho.json``.
+    settings
+        ``ortho.tile_px`` (blocks), ``ortho.quicklook_px``, ``ortho.seam_tolerance_m``.
+
+    Returns
+    -------
+    written
+        The four files written.
+    warnings
+        Missing chunks, seams beyond tolerance, a GSD other than ``ortho.gsd_m``.
+    summary
+        Grid, pixel counts, worst seam, seconds.
+
+    Raises
+    ------
+    ProcessingError
+        No chunk has an ortho; chunks on different CRSs or grids (GSD, phase).
+    InputError
+        A chunk raster that is unreadable or not an ortho / DSM.
+    """
+    from railsight.core.mosaic import owner_raster, select_sources, tiles_over_cores
+    from railsight.io.cog import CogWriter, RasterSpec
+    from railsight.io.rasters import WindowReader
+
+    started = time.time()
+    cfg = settings.ortho
+    if len(chunk_orthos) != len(cores):
+        raise ValueError(f"{len(chunk_orthos)} chunk orthos but {len(cores)} cores")
+    if cfg.tile_px % 16:
+        raise ParameterError(f"ortho.tile_px {cfg.tile_px}: must be a multiple of 16 (a GeoTIFF block)", hint="e.g. 512")
+    warnings: list[str] = []
+    chunks, crs, grid = _chunk_inputs(chunk_orthos, warnings)
+    if abs(grid.gsd - cfg.gsd_m) > 1e-6 * cfg.gsd_m:
+        warnings.append(f"the chunk orthos have a GSD of {grid.gsd:g} m, not ortho.gsd_m {cfg.gsd_m:g} m; the mosaic keeps theirs")
+    by_index = {c.index: c for c in chunks}
+    tile = cfg.tile_px
+    tiles = tiles_over_cores(grid, cores, tile)
+    import shapely
+
+    tree = shapely.STRtree([c if c is not None else shapely.Point() for c in cores])
+    o_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], tile)
+    d_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 1, "float32", DSM_NODATA, ["gray"], tile)
+    rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
+    ortho_px = dsm_px = filled_px = 0
+    written = 0
+    t0 = time.time()
+    with atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
+        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
+            for col, row, w, h in tiles:
+                hit = (rects[:, 0] < col + w) & (rects[:, 2] > col) & (rects[:, 1] < row + h) & (rects[:, 3] > row)
+                cands = [chunks[k] for k in np.nonzero(hit)[0]]
+                if not cands:
+                    continue
+                transform = grid.window_transform(col, row)
+                near = tree.query(shapely.box(*grid.window_bounds(col, row, w, h)), predicate="intersects")
+                owner = owner_raster(cores, sorted(int(i) for i in near), transform, (h, w))
+                if not (owner >= 0).any():
+                    continue
+                rgba = [reader.read(c.ortho, col - c.col, row - c.row, w, h) for c in cands]
+                src = select_sources(owner, [c.index for c in cands], [r[3] > 0 for r in rgba], cores, transform)
+                with_dsm = [c for c in cands if c.dsm is not None]
+                dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]  # type: ignore[arg-type]
+                dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
+                dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores, transform)
+                out = np.zeros((4, h, w), np.uint8)
+                dsm = np.full((h, w), DSM_NODATA, np.float32)
+                for c, r in zip(cands, rgba, strict=True):
+                    sel = src == c.index
+                    if sel.any():
+                        out[:, sel] = r[:, sel]
+                        c.ortho_px += int(sel.sum())
+                for c, d in zip(with_dsm, dsms, strict=True):
+                    sel = dsrc == c.index
+                    if sel.any():
+                        dsm[sel] = d[sel]
+                        c.dsm_px += int(sel.sum())
+                n_o = int((src >= 0).sum())
+                if n_o == 0 and not (dsrc >= 0).any():
+                    continue  # left sparse: no data
+                ortho_px += n_o
+                dsm_px += int((dsrc >= 0).sum())
+                filled_px += int(((src >= 0) & (src != owner)).sum())
+                ortho_w.write(col, row, out)
+                dsm_w.write(col, row, dsm)
+                written += 1
+            t_tiles = time.time() - t0
+            tf = time.time()
+        t_finish = time.time() - tf
+        ts = time.time()
+        seams = []
+        tol_mm = cfg.seam_tolerance_m * 1000.0
+        for a, b in zip(chunks, chunks[1:], strict=False):
+            if b.index != a.index + 1:
+                continue  # a chunk between them is missing: they are no neighbours
+            s = _seam(a, b, grid, reader)
+            seams.append(s)
+            if s["shift_mm"] is None:
+                warnings.append(f"seam {a.ortho} | {b.ortho}: too little common ground to measure ({s['overlap_px']} px)")
+                continue
+            if s["shift_mm"] > tol_mm or (s["dz_median_mm"] is not None and abs(s["dz_median_mm"]) > tol_mm):
+                warnings.append(
+                    f"seam {a.ortho} | {b.ortho}: the chunks disagree by {s['shift_mm']:.0f} mm horizontally and "
+                    f"{s['dz_median_mm'] if s['dz_median_mm'] is not None else float('nan'):.0f} mm in height "
+                    f"(ortho.seam_tolerance_m {cfg.seam_tolerance_m:g}); check their georeferencing (GCPs)"
+                )
+        t_seams = time.time() - ts
+        _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
+        seconds = time.time() - started
+        shifts = [s["shift_mm"] for s in seams if s["shift_mm"] is not None]
+        dzs = [abs(s["dz_median_mm"]) for s in seams if s["dz_median_mm"] is not None]
+        summary = {
+            "gsd_m": grid.gsd,
+            "width_px": grid.width,
+            "height_px": grid.height,
+            "chunks": len(chunk_orthos),
+            "chunks_missing": len(chunk_orthos) - len(chunks),
+            "tiles": written,
+            "ortho_px": ortho_px,
+            "filled_from_neighbours_px": filled_px,
+            "seam_max_shift_mm": round(max(shifts), 1) if shifts else None,
+            "seam_max_dz_mm": round(max(dzs), 1) if dzs else None,
+            "seconds": round(seconds, 3),
+        }
+        report = {
+            **summary,
+            "crs": crs,
+            "transform": list(grid.transform)[:6],
+            "dsm_nodata": DSM_NODATA,
+            "dsm_px": dsm_px,
+            "sources": [
+                {"chunk": i, "ortho": str(p), "present": i in by_index,
+                 **({"offset_px": [by_index[i].col, by_index[i].row], "size_px": [by_index[i].width, by_index[i].height],
+                     "ortho_px": by_index[i].ortho_px, "dsm_px": by_index[i].dsm_px, "dsm": str(by_index[i].dsm) if by_index[i].dsm else None}
+                    if i in by_index else {})}
+                for i, p in enumerate(chunk_orthos)
+            ],
+            "seams": seams,
+            "timings": {"tiles_s": round(t_tiles, 3), "finish_cogs_s": round(t_finish, 3), "seams_s": round(t_seams, 3)},
+            "warnings": warnings,
+        }
+        (tmp / "ortho.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    names = ["ortho.tif", "dsm.tif", "quicklook.png", "ortho.json"]
+    return [Path(out_dir) / n for n in names if (Path(out_dir) / n).is_file()], warnings, summary

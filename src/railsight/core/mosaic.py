@@ -400,11 +400,12 @@ def seam_check(
     b = np.asarray(grey_b, np.float32)
     m8 = valid.astype(np.uint8)
     # Taper: eroded, then blurred, so the weights reach zero inside the common area.
-    taper = cv2.GaussianBlur(cv2.erode(m8, np.ones((9, 9), np.uint8)).astype(np.float32), (0, 0), 4.0).astype(np.float64)
+    taper = cv2.GaussianBlur(cv2.erode(m8, np.ones((9, 9), np.uint8)).astype(np.float32), (0, 0), 4.0)
     if not taper.any():
         return SeamCheck(n, None, None, None, None, None, n_dz, dz)
-    wa = (a - float(a[valid].mean())) * taper
-    wb = (b - float(b[valid].mean())) * taper
+    # float32 throughout: half the memory of the FFTs, and ample for a shift of a fraction of a pixel.
+    wa = (a - np.float32(a[valid].mean())) * taper
+    wb = (b - np.float32(b[valid].mean())) * taper
     (sx, sy), response = cv2.phaseCorrelate(wa, wb)
     ecc: float | None = None
     warp = np.array([[1, 0, sx], [0, 1, sy]], np.float32)

@@ -684,45 +684,48 @@ def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[li
     return chunks, metas[0].crs, grid
 
 
-def _overlaps(a: _Chunk, b: _Chunk) -> tuple[int, int, int, int] | None:
-    """The intersection ``(col, row, w, h)`` of two chunks' rasters in the mosaic grid, or None."""
-    c0, r0 = max(a.col, b.col), max(a.row, b.row)
-    c1, r1 = min(a.col + a.width, b.col + b.width), min(a.row + a.height, b.row + b.height)
-    return (c0, r0, c1 - c0, r1 - r0) if c1 > c0 and r1 > r0 else None
+@dataclass
+class _Overlap:
+    """Where two neighbouring chunks both have ortho data, gathered tile by tile: pixel count, box, centre."""
+
+    n: int = 0
+    col0: int = 1 << 62
+    row0: int = 1 << 62
+    col1: int = -1
+    row1: int = -1
+    sum_col: float = 0.0
+    sum_row: float = 0.0
+
+    def add(self, both: NDArray[np.bool_], col: int, row: int) -> None:
+        rows, cols = np.nonzero(both)
+        if not len(rows):
+            return
+        self.n += len(rows)
+        self.col0, self.col1 = min(self.col0, col + int(cols.min())), max(self.col1, col + int(cols.max()))
+        self.row0, self.row1 = min(self.row0, row + int(rows.min())), max(self.row1, row + int(rows.max()))
+        self.sum_col += float(cols.sum()) + col * len(cols)
+        self.sum_row += float(rows.sum()) + row * len(rows)
+
+    def window(self, side: int) -> tuple[int, int, int, int]:
+        """``(col, row, w, h)``: the box of the common area, cut to ``side`` around its centre."""
+        cc, cr = int(self.sum_col / self.n), int(self.sum_row / self.n)
+        c0, c1 = max(self.col0, cc - side // 2), min(self.col1 + 1, cc + side // 2)
+        r0, r1 = max(self.row0, cr - side // 2), min(self.row1 + 1, cr + side // 2)
+        return c0, r0, c1 - c0, r1 - r0
 
 
 #: Longest side of the window a seam is measured on (px): a few metres of track are plenty.
-SEAM_WINDOW_PX = 1024
+SEAM_WINDOW_PX = 768
 
 
-def _seam(a: _Chunk, b: _Chunk, grid: Any, reader: Any) -> dict[str, Any]:
-    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_check`) on their common area."""
+def _seam(a: _Chunk, b: _Chunk, overlap: _Overlap, grid: Any, reader: Any) -> dict[str, Any]:
+    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_check`) around the middle of their common area."""
     from railsight.core.mosaic import seam_check
 
     out: dict[str, Any] = {"chunks": [a.index, b.index], "window": None}
-    win = _overlaps(a, b)
-    if win is None:
+    if overlap.n == 0:
         return out | seam_check(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool), grid.gsd).as_dict()
-    col, row, w, h = win
-    # Where both have data, found on a decimated read (the overviews), then measured at full resolution.
-    f = max(1, math.ceil(max(w, h) / SEAM_WINDOW_PX))
-    if f > 1:
-        shape = (max(1, h // f), max(1, w // f))
-        ca = reader.read(a.ortho, col - a.col, row - a.row, shape[1] * f, shape[0] * f, out_shape=shape)[3] > 0
-        cb = reader.read(b.ortho, col - b.col, row - b.row, shape[1] * f, shape[0] * f, out_shape=shape)[3] > 0
-        both = np.argwhere(ca & cb)
-        if len(both):
-            (i0, j0), (i1, j1) = both.min(axis=0), both.max(axis=0)
-            ci, cj = both.mean(axis=0)
-            # The bounding box of the common area, cut down around its centre to the window size.
-            r_lo, r_hi = (i0 - 1) * f, (i1 + 2) * f
-            c_lo, c_hi = (j0 - 1) * f, (j1 + 2) * f
-            half = SEAM_WINDOW_PX // 2
-            r_lo, r_hi = max(r_lo, int(ci * f) - half), min(r_hi, int(ci * f) + half)
-            c_lo, c_hi = max(c_lo, int(cj * f) - half), min(c_hi, int(cj * f) + half)
-            r_lo, c_lo = max(0, r_lo), max(0, c_lo)
-            r_hi, c_hi = min(h, r_hi), min(w, c_hi)
-            col, row, w, h = col + c_lo, row + r_lo, c_hi - c_lo, r_hi - r_lo
+    col, row, w, h = overlap.window(SEAM_WINDOW_PX)
     out["window"] = [int(col), int(row), int(w), int(h)]
     ra = reader.read(a.ortho, col - a.col, row - a.row, w, h)
     rb = reader.read(b.ortho, col - b.col, row - b.row, w, h)
@@ -803,13 +806,22 @@ def mosaic_chunks(
     import shapely
 
     tree = shapely.STRtree([c if c is not None else shapely.Point() for c in cores])
+    for c in cores:
+        if c is not None:
+            shapely.prepare(c)  # many contains(tile) tests
     o_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], tile)
     d_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 1, "float32", DSM_NODATA, ["gray"], tile)
     rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
     ortho_px = dsm_px = filled_px = 0
+    overlaps: dict[tuple[int, int], _Overlap] = {}
     written = 0
     t0 = time.time()
-    with atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
+    import rasterio
+
+    from railsight.io.cog import GDAL_CACHE_MB
+
+    # One bounded GDAL block cache for the reads too (its default is a share of the machine's memory).
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
         with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
             for col, row, w, h in tiles:
                 hit = (rects[:, 0] < col + w) & (rects[:, 2] > col) & (rects[:, 1] < row + h) & (rects[:, 3] > row)
@@ -817,34 +829,50 @@ def mosaic_chunks(
                 if not cands:
                     continue
                 transform = grid.window_transform(col, row)
-                near = tree.query(shapely.box(*grid.window_bounds(col, row, w, h)), predicate="intersects")
-                owner = owner_raster(cores, sorted(int(i) for i in near), transform, (h, w))
-                if not (owner >= 0).any():
-                    continue
+                box = shapely.box(*grid.window_bounds(col, row, w, h))
+                near = sorted(int(i) for i in tree.query(box, predicate="intersects"))
+                inside = [i for i in near if cores[i].contains(box)]
+                if inside:
+                    owner = np.full((h, w), inside[0], np.int32)  # the tile lies in one core: no rasterizing
+                else:
+                    owner = owner_raster(cores, near, transform, (h, w))
+                    if not (owner >= 0).any():
+                        continue
                 rgba = [reader.read(c.ortho, col - c.col, row - c.row, w, h) for c in cands]
-                src = select_sources(owner, [c.index for c in cands], [r[3] > 0 for r in rgba], cores, transform)
+                valid = [r[3] > 0 for r in rgba]
+                src = select_sources(owner, [c.index for c in cands], valid, cores, transform)
+                for k in range(len(cands) - 1):
+                    for m in range(k + 1, len(cands)):
+                        pair = (cands[k].index, cands[m].index)
+                        if pair[1] == pair[0] + 1:
+                            overlaps.setdefault(pair, _Overlap()).add(valid[k] & valid[m], col, row)
                 with_dsm = [c for c in cands if c.dsm is not None]
                 dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]  # type: ignore[arg-type]
                 dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
                 dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores, transform)
+                n_o = int((src >= 0).sum())
+                n_d = int((dsrc >= 0).sum())
+                if n_o == 0 and n_d == 0:
+                    continue  # left sparse: no data
                 out = np.zeros((4, h, w), np.uint8)
                 dsm = np.full((h, w), DSM_NODATA, np.float32)
                 for c, r in zip(cands, rgba, strict=True):
                     sel = src == c.index
-                    if sel.any():
-                        out[:, sel] = r[:, sel]
-                        c.ortho_px += int(sel.sum())
+                    n = int(np.count_nonzero(sel))
+                    if n == h * w:
+                        out = r
+                    elif n:
+                        np.copyto(out, r, where=sel[None])
+                    c.ortho_px += n
                 for c, d in zip(with_dsm, dsms, strict=True):
                     sel = dsrc == c.index
-                    if sel.any():
-                        dsm[sel] = d[sel]
-                        c.dsm_px += int(sel.sum())
-                n_o = int((src >= 0).sum())
-                if n_o == 0 and not (dsrc >= 0).any():
-                    continue  # left sparse: no data
+                    n = int(np.count_nonzero(sel))
+                    if n:
+                        np.copyto(dsm, d, where=sel)
+                    c.dsm_px += n
                 ortho_px += n_o
-                dsm_px += int((dsrc >= 0).sum())
-                filled_px += int(((src >= 0) & (src != owner)).sum())
+                dsm_px += n_d
+                filled_px += int(np.count_nonzero((src >= 0) & (src != owner)))
                 ortho_w.write(col, row, out)
                 dsm_w.write(col, row, dsm)
                 written += 1
@@ -857,7 +885,7 @@ def mosaic_chunks(
         for a, b in zip(chunks, chunks[1:], strict=False):
             if b.index != a.index + 1:
                 continue  # a chunk between them is missing: they are no neighbours
-            s = _seam(a, b, grid, reader)
+            s = _seam(a, b, overlaps.get((a.index, b.index), _Overlap()), grid, reader)
             seams.append(s)
             if s["shift_mm"] is None:
                 warnings.append(f"seam {a.ortho} | {b.ortho}: too little common ground to measure ({s['overlap_px']} px)")

@@ -264,6 +264,10 @@ def test_missing_chunk_is_filled_from_neighbours(tmp_path: Path) -> None:
     in1 = shapely.contains_xy(cores[1], x, y) & (got[3] > 0)
     assert (src[in1 & (s < CUTS[0] + OVERLAP - 0.2)] == 0).all() and (src[in1 & (s > CUTS[1] - OVERLAP + 0.2)] == 2).all()
     assert not got[3][shapely.contains_xy(cores[1], x, y) & (s > CUTS[0] + OVERLAP + 0.2) & (s < CUTS[1] - OVERLAP - 0.2)].any()
+    sources = json.loads((out / "ortho.json").read_text())["sources"]
+    assert [x["present"] for x in sources] == [True, False, True]
+    assert sources[1]["core_filled_from_neighbours_px"] == summary["filled_from_neighbours_px"] == int(in1.sum())
+    assert sources[0]["core_filled_from_neighbours_px"] == 0 == sources[2]["core_filled_from_neighbours_px"]
 
 
 def test_seam_check_measures_shift_and_height(tmp_path: Path) -> None:
@@ -352,3 +356,21 @@ def test_align_grids_offsets() -> None:
     grid, offsets = align_grids(["a", "b"], [a, b], [(100, 50), (100, 50)])
     assert offsets == [(0, 5), (37, 0)] and (grid.width, grid.height) == (137, 55)
     assert grid.x0 == a.c and grid.y0 == b.f
+
+
+def test_missing_dsm_keeps_the_ortho(tmp_path: Path) -> None:
+    orthos, cores, _, _ = _write_chunks(tmp_path / "chunks")
+    (orthos[1].parent / "dsm.tif").unlink()
+    out = tmp_path / "ortho"
+    _, warnings, _ = mosaic_chunks(orthos, cores, out, _settings())
+    assert len(warnings) == 1 and str(orthos[1].parent / "dsm.tif") in warnings[0]
+    got, out_t = _read(out / "ortho.tif")
+    with rasterio.open(out / "dsm.tif") as d:
+        dsm = d.read(1)
+    cols, rows = np.meshgrid(np.arange(got.shape[2]), np.arange(got.shape[1]))
+    x, y = out_t @ (cols + 0.5, rows + 0.5)
+    s = _chainage(x, y)
+    mid = shapely.contains_xy(cores[1], x, y) & (s > CUTS[0] + OVERLAP + 1) & (s < CUTS[1] - OVERLAP - 1)
+    assert (got[0][mid & (got[3] > 0)] == _red(1)).all() and (got[3][mid] > 0).sum() > 1000  # the ortho is chunk 1's
+    assert (dsm[mid] == DSM_NODATA).all()  # its DSM is gone: nothing there but what the neighbours reach
+    assert (dsm[shapely.contains_xy(cores[1], x, y) & (got[3] > 0) & (s < CUTS[0] + OVERLAP - 1)] != DSM_NODATA).all()

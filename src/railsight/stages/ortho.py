@@ -53,6 +53,13 @@ field edge) are smoothed over about ``ortho.ground_cell_m``.
 
 A GSD finer than half the median best footprint (the images hold no more
 detail) gives a warning naming the finest sensible one.
+
+Chunked runs: :func:`mosaic_chunks` mosaics the chunks' ``ortho.tif`` and
+``dsm.tif`` (one pixel grid, so integer offsets and no resampling) into the same
+four outputs, tile by tile; each pixel comes from the chunk whose core holds it,
+else from the nearest neighbour with data (:mod:`railsight.core.mosaic`), and
+``ortho.json`` adds the sources, per-chunk pixel counts and a seam check per
+pair of neighbours (shift and DSM difference).
 """
 
 from __future__ import annotations
@@ -814,6 +821,7 @@ def mosaic_chunks(
     rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
     ortho_px = dsm_px = filled_px = 0
     overlaps: dict[tuple[int, int], _Overlap] = {}
+    core_filled = np.zeros(len(cores), np.int64)  # per core: ortho pixels taken from another chunk
     written = 0
     t0 = time.time()
     import rasterio
@@ -872,7 +880,10 @@ def mosaic_chunks(
                     c.dsm_px += n
                 ortho_px += n_o
                 dsm_px += n_d
-                filled_px += int(np.count_nonzero((src >= 0) & (src != owner)))
+                filled = (src >= 0) & (src != owner)
+                if filled.any():
+                    core_filled += np.bincount(owner[filled], minlength=len(cores))
+                    filled_px += int(np.count_nonzero(filled))
                 ortho_w.write(col, row, out)
                 dsm_w.write(col, row, dsm)
                 written += 1
@@ -921,7 +932,7 @@ def mosaic_chunks(
             "dsm_nodata": DSM_NODATA,
             "dsm_px": dsm_px,
             "sources": [
-                {"chunk": i, "ortho": str(p), "present": i in by_index,
+                {"chunk": i, "ortho": str(p), "present": i in by_index, "core_filled_from_neighbours_px": int(core_filled[i]),
                  **({"offset_px": [by_index[i].col, by_index[i].row], "size_px": [by_index[i].width, by_index[i].height],
                      "ortho_px": by_index[i].ortho_px, "dsm_px": by_index[i].dsm_px, "dsm": str(by_index[i].dsm) if by_index[i].dsm else None}
                     if i in by_index else {})}

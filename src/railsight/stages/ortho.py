@@ -467,7 +467,10 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         Nothing to project (no motion, no points in the corridor).
     """
     from railsight.io.cog import CogWriter, RasterSpec
+    from railsight.stages.chunks import chunk_plan
 
+    if chunk_plan(project, settings) is not None:
+        return _mosaic_project_chunks(project, settings)
     started = time.time()
     cfg = settings.ortho
     if not (math.isfinite(cfg.gsd_m) and cfg.gsd_m > 0):
@@ -608,10 +611,25 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
     return []
 
 
+def _mosaic_project_chunks(project: Project, settings: Settings) -> StageResult:
+    """``ortho/`` of a project mapped in chunks: the mosaic of the chunks' orthos."""
+    from railsight.stages.chunks import chunk_results, read_cores
+
+    cores, _ = read_cores(project, settings.project.crs)
+    mapped = [r for r in chunk_results(project) if cores[r.index] is not None]  # chunks with positions
+    _written, warnings, summary = mosaic_chunks(
+        [r.root / "ortho" / "ortho.tif" for r in mapped], [cores[r.index] for r in mapped], project.stage_dir(STAGE.folder), settings
+    )
+    return StageResult(outputs=[project.stage_dir(STAGE.folder)], warnings=warnings, summary=summary)
+
+
 def _applies(project: Project, settings: Settings) -> str | None:
     """No georeferenced model (no GNSS), no orthophoto; a reconstruction already in place is used."""
+    from railsight.stages.chunks import chunk_plan
     from railsight.stages.reconstruct import STAGE as RECONSTRUCT
 
+    if chunk_plan(project, settings) is not None:
+        return None  # the chunks' orthos are mosaicked
     if (project.stage_dir("reconstruction") / "georef.json").is_file():
         return None
     reason = RECONSTRUCT.applies(project, settings)
@@ -622,7 +640,8 @@ STAGE = Stage(
     name="ortho",
     folder="ortho",
     section="ortho",
-    after=("reconstruct", "keyframes"),
+    # chunks: in a project mapped in chunks, the chunks' orthos are mosaicked.
+    after=("reconstruct", "keyframes", "chunks"),
     inputs=_inputs,
     run=run,
     applies=_applies,

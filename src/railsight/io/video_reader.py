@@ -16,11 +16,13 @@ decodable frame is an :class:`~railsight.errors.InputError`.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from functools import partial
 from datetime import datetime
+from fractions import Fraction
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +36,10 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["FrameScan", "VideoFrame", "VideoInfo", "crop_rows", "gray_size", "iter_frames", "probe_video", "scan_video"]
+__all__ = [
+    "FrameScan", "VideoFrame", "VideoInfo", "crop_rows", "gray_size", "iter_frames", "probe_video", "pts_frame_index",
+    "scan_video", "seek_before_frame", "stream_frame_rate",
+]
 
 
 @dataclass(frozen=True)
@@ -415,3 +420,38 @@ def scan_video(
     if t.size > 1 and np.any(np.diff(t) <= 0):
         warnings.append(f"{path}: frame timestamps are not strictly increasing; repeated ones were kept in order")
     return FrameScan(info=info, times_s=t, gray=gray, truncated=truncated, warnings=warnings)
+
+
+# --------------------------------------------------------------------------- seeking
+
+
+def stream_frame_rate(stream: Any) -> Fraction | None:
+    """The frame rate of a PyAV video stream as an exact fraction (average, else guessed), or None."""
+    for rate in (stream.average_rate, stream.guessed_rate):
+        if rate:
+            return Fraction(rate)
+    return None
+
+
+def pts_frame_index(pts: int, start_pts: int, time_base: Fraction, fps: Fraction) -> int:
+    """Frame number of a presentation timestamp in a constant-frame-rate stream.
+
+    ``round((pts - start_pts) * time_base * fps)``, computed in exact
+    fractions (no float rounding for hour-long videos).
+    """
+    return round((Fraction(pts) - start_pts) * Fraction(time_base) * Fraction(fps))
+
+
+def seek_before_frame(container: Any, stream: Any, index: int, fps: Fraction) -> None:
+    """Seek ``stream`` to the key frame at or before frame ``index`` (constant frame rate assumed).
+
+    The next ``container.decode(stream)`` starts at that key frame (an IDR
+    frame for H.264, from which decoding is exact); the caller identifies the
+    frames it gets by their timestamps (:func:`pts_frame_index`) and must
+    check them, since a variable frame rate or a poor index can land
+    elsewhere.
+    """
+    start = int(stream.start_time or 0)
+    tb = Fraction(stream.time_base)
+    target = start + math.floor(Fraction(max(0, index)) / (Fraction(fps) * tb))
+    container.seek(target, backward=True, any_frame=False, stream=stream)

@@ -19,9 +19,22 @@ speed that predicts the next key frame).  Writes into ``keyframes/``:
     (``<image name>.png`` in a mask folder).
 ``keyframes.json``
     Settings used, the pinhole camera of the undistorted images, counts, the
-    stretches without overlap, and timings.
+    stretches without overlap, the frames considered of each video
+    (``videos``: ``first_frame``, ``last_frame``, global numbers, and
+    whether it was entered by a seek), and timings.
 
-How: each video is decoded once, sequentially (PyAV, FFmpeg threads); only
+The frames considered are those frames.csv lists: per video, the range from
+its first to its last listed frame (numbered in the video by ingest.json's
+``first_frame``); a video with no listed frame is not opened.  A normal
+project lists every frame; a chunk of a corridor run lists a slice.  A range
+that starts inside a video is entered by a seek to the key frame (IDR) before
+it, and the frames are identified by their timestamps (constant frame rate)
+and checked against frames.csv's ``video_time_s``; when that does not check
+out the video is decoded from its start instead, with a warning.  Decoding
+from an IDR frame gives the same pixels as decoding from the start, so the
+key frame images do not depend on how the range was entered.
+
+How: each range is decoded once, forward (PyAV, FFmpeg threads); only
 frames the search asks for are converted (the luma plane, area-downscaled to
 ``match_width`` by libswscale, then undistorted with maps built once per
 video size), features are detected once per frame inside the overlap
@@ -43,11 +56,13 @@ without editing the file (the manifest records the setting used, so a later
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -150,65 +165,263 @@ def _read_frames_csv(path: Path) -> _FrameTable | None:
     return table
 
 
+@dataclass(frozen=True)
+class _Range:
+    """The frames of one video that keyframes considers."""
+
+    first_frame: int | None  # global number of the video's frame 0; None: on from the previous video's last
+    start: int  # first frame of the range, numbered in the video
+    stop: int | None  # last frame of the range, in the video; None: to the video's end
+
+
+def _plan_ranges(ingest_dir: Path, table: _FrameTable | None, n_videos: int) -> tuple[list[_Range | None], list[str]]:
+    """Per video, the range of frames that frames.csv lists (None: no frame listed, the video is not opened).
+
+    A chunk's frames.csv lists a slice of the campaign's frames; a normal
+    project's lists them all (each range is then the whole video, decoded as
+    always).  Without frames.csv, or one without the ``video`` column, every
+    video is taken whole.
+    """
+    whole = [_Range(None, 0, None) for _ in range(n_videos)]
+    frames_csv = ingest_dir / "frames.csv"
+    if table is None:
+        return list(whole), []
+    if not table.enh:
+        raise InputError(f"{frames_csv}: lists no frames", hint="rerun 'railsight ingest' (or give the chunk a slice with frames)")
+    if not table.video:
+        return list(whole), []
+    bounds: dict[int, tuple[int, int]] = {}
+    for f, v in table.video.items():
+        lo, hi = bounds.get(v, (f, f))
+        bounds[v] = (min(lo, f), max(hi, f))
+    outside = sorted(v for v in bounds if not 0 <= v < n_videos)
+    if outside:
+        raise InputError(
+            f"{frames_csv}: lists frames of video {outside[0]} but inputs.video has {n_videos} video(s)",
+            hint="rerun 'railsight ingest' after changing inputs.video",
+        )
+    info_path = ingest_dir / "ingest.json"
+    try:
+        entries = json.loads(info_path.read_text(encoding="utf-8"))["videos"]
+        spans = {v: (int(entries[v]["first_frame"]), int(entries[v]["frames"])) for v in bounds}
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+        raise InputError(
+            f"{info_path}: missing, or without the first frame and frame count of every video ({exc.__class__.__name__})",
+            hint="rerun 'railsight ingest'; a chunk needs the campaign's ingest.json beside its frames.csv",
+        ) from None
+    plan: list[_Range | None] = []
+    warnings: list[str] = []
+    for v in range(n_videos):
+        if v not in bounds:
+            plan.append(None)
+            continue
+        first, count = spans[v]
+        lo, hi = bounds[v][0] - first, bounds[v][1] - first
+        if lo < 0 or hi >= count:
+            raise InputError(
+                f"{frames_csv}: frames {bounds[v][0]}..{bounds[v][1]} of video {v} lie outside it "
+                f"(frames {first}..{first + count - 1} by {info_path.name})",
+                hint="frames.csv and ingest.json must come from the same ingest run",
+            )
+        whole_video = lo == 0 and hi == count - 1
+        if not whole_video and hi - lo + 1 < MIN_FRAMES:
+            warnings.append(f"video {v}: only {hi - lo + 1} frame(s) listed in frames.csv; not used")
+            plan.append(None)
+            continue
+        plan.append(_Range(first, lo, None if hi == count - 1 else hi))
+    if all(r is None for r in plan):
+        raise InputError(f"{frames_csv}: lists fewer than {MIN_FRAMES} frames of any video", hint="give the chunk a longer slice")
+    return plan, warnings
+
+
 # --------------------------------------------------------------------------- decoding
 
 
-class _FrameSource:
-    """Sequential decoding of one video with a window of held frames.
+class _SeekMismatch(Exception):
+    """A frame decoded after a seek is not the frame its number says (variable frame rate, bad index)."""
 
-    Frames ``[released, decoded)`` are held as PyAV frames (no conversion);
-    :meth:`get` decodes forward to a frame, :meth:`release` forgets the
-    frames below one.  Asking for a released frame is a bug.
+
+class _FrameSource:
+    """Decoding of one video's frames ``[start, stop]`` with a window of held frames.
+
+    Frames are numbered from ``start`` (index 0 is the video's frame
+    ``start``).  Frames ``[released, decoded)`` are held as PyAV frames (no
+    conversion); :meth:`get` decodes forward to a frame, :meth:`release`
+    forgets the frames below one.  Asking for a released frame is a bug.
+
+    With ``start > 0`` and ``seek``, the video is entered at the key frame at
+    or before ``start`` and each decoded frame is identified by its
+    timestamp (constant frame rate); the frame ``start`` must also lie
+    within half a frame of its ``expect_s`` time (frames.csv).  When that
+    does not check out the video is decoded from its start instead
+    (:attr:`seek_warning` says why); a frame later in the range that does
+    not check out raises :class:`_SeekMismatch` (the caller starts over
+    without seeking).  ``stop`` None: to the end of the video.
     """
 
-    def __init__(self, path: Path) -> None:
-        import av
-
+    def __init__(
+        self,
+        path: Path,
+        start: int = 0,
+        stop: int | None = None,
+        expect_s: dict[int, float] | None = None,
+        seek: bool = True,
+    ) -> None:
         if not path.is_file():
             raise InputError(f"{path}: no such video file", hint="check inputs.video in railsight.yaml")
-        try:
-            self._container = av.open(str(path), metadata_errors="replace")
-        except (av.FFmpegError, OSError, ValueError) as exc:
-            raise InputError(f"{path}: cannot open the video ({exc.__class__.__name__})", hint="check the file plays") from None
-        if not self._container.streams.video:
-            self._container.close()
-            raise InputError(f"{path}: has no video stream", hint="give the camera's MP4 file")
         self.path = path
-        stream = self._container.streams.video[0]
-        stream.thread_type = "AUTO"
-        self.width = int(stream.codec_context.width)
-        self.height = int(stream.codec_context.height)
-        self.frame_count = int(stream.frames or 0)
-        self._iter = self._container.decode(stream)
+        self.start = start
+        self._limit = None if stop is None else max(0, stop - start + 1)
+        self._expect = expect_s or {}
         self._held: dict[int, Any] = {}
         self.times: list[float] = []
         self._start: float | None = None
         self.ended = False
         self.error: str | None = None
         self.released = 0
+        self.seeked = False
+        self.seek_warning: str | None = None
+        self._skip = 0
+        self._open()
+        if start > 0 and seek:
+            reason = self._seek()
+            if reason is not None:
+                self.seek_warning = (
+                    f"{path.name}: seeking to frame {start} did not check out ({reason}); decoded from the video's start instead"
+                )
+                self._container.close()
+                self._open()
+                self._held.clear()
+                self.times.clear()
+        if start > 0 and not self.seeked:
+            self._skip = start
+
+    def _open(self) -> None:
+        import av
+
+        try:
+            self._container = av.open(str(self.path), metadata_errors="replace")
+        except (av.FFmpegError, OSError, ValueError) as exc:
+            raise InputError(f"{self.path}: cannot open the video ({exc.__class__.__name__})", hint="check the file plays") from None
+        if not self._container.streams.video:
+            self._container.close()
+            raise InputError(f"{self.path}: has no video stream", hint="give the camera's MP4 file")
+        stream = self._container.streams.video[0]
+        stream.thread_type = "AUTO"
+        self._stream = stream
+        self.width = int(stream.codec_context.width)
+        self.height = int(stream.codec_context.height)
+        self.frame_count = int(stream.frames or 0)
+        self._iter = self._container.decode(stream)
+
+    @property
+    def expected_frames(self) -> int:
+        """Frames the range should hold (the declared count less ``start`` when open-ended)."""
+        if self._limit is not None:
+            return self._limit
+        return max(0, self.frame_count - self.start)
+
+    def _seek(self) -> str | None:
+        """Enter the video at frame ``start`` by a seek; None when it checked out, else why not."""
+        import av
+
+        from railsight.io.video_reader import pts_frame_index, seek_before_frame, stream_frame_rate
+
+        stream = self._stream
+        fps = stream_frame_rate(stream)
+        if fps is None or stream.time_base is None:
+            return "the stream declares no frame rate"
+        if self.start not in self._expect:
+            return f"frames.csv gives no video_time_s for frame {self.start}"
+        self._fps, self._tb = fps, Fraction(stream.time_base)
+        self._start_pts = int(stream.start_time or 0)
+        back = 0
+        # A demuxer's index may place the key frame found after the wanted
+        # frame (B-frame delay); step back further and try again.
+        for _ in range(4):
+            try:
+                seek_before_frame(self._container, stream, self.start - back, fps)
+                self._iter = self._container.decode(stream)
+                prev: int | None = None
+                for frame in self._iter:
+                    if frame.pts is None:
+                        return "a frame without a timestamp"
+                    idx = pts_frame_index(frame.pts, self._start_pts, self._tb, fps)
+                    if prev is not None and idx != prev + 1:
+                        return f"frame numbers from timestamps jump from {prev} to {idx}: not a constant frame rate"
+                    if prev is None and idx > self.start:
+                        break
+                    prev = idx
+                    if idx == self.start:
+                        t = float((frame.pts - self._start_pts) * self._tb)
+                        want = self._expect[self.start]
+                        if abs(t - want) > 0.5 / float(fps):
+                            return f"it is at {t:.4f} s in the video, frames.csv says {want:.4f} s"
+                        self.seeked = True
+                        self._next = idx
+                        self._record(frame, t)
+                        return None
+                else:
+                    return "the video ended before the frame"
+            except (av.FFmpegError, EOFError, OSError) as exc:
+                return f"{exc.__class__.__name__} while seeking"
+            back = max(2 * back, int(round(float(fps))))
+        return "every seek landed after the frame"
+
+    def _record(self, frame: Any, t: float) -> None:
+        index = len(self.times)
+        self.times.append(t)
+        if index >= self.released:
+            self._held[index] = frame
 
     def _decode_one(self) -> bool:
         import av
 
         if self.ended:
             return False
+        if self._limit is not None and len(self.times) >= self._limit:
+            self.ended = True
+            return False
         try:
             frame = next(self._iter)
+            while self._skip > 0:
+                # Sequential decoding into a range: frames before it are dropped.
+                self._note_start(frame)
+                self._skip -= 1
+                frame = next(self._iter)
         except StopIteration:
             self.ended = True
             return False
         except (av.FFmpegError, EOFError, OSError) as exc:
             self.ended = True
-            self.error = f"{self.path}: decoding stopped after {len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
+            self.error = f"{self.path}: decoding stopped after {self.start + len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
             return False
-        ts = float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time or 0.0)
-        if self._start is None:
-            self._start = ts
-        index = len(self.times)
-        self.times.append(ts - self._start)
-        if index >= self.released:
-            self._held[index] = frame
+        if self.seeked:
+            self._next += 1
+            from railsight.io.video_reader import pts_frame_index
+
+            idx = None if frame.pts is None else pts_frame_index(frame.pts, self._start_pts, self._tb, self._fps)
+            if idx != self._next:
+                raise _SeekMismatch(f"frame {self._next} after the seek has the timestamp of frame {idx}")
+            t = float((frame.pts - self._start_pts) * self._tb)
+            want = self._expect.get(idx)
+            if want is not None and abs(t - want) > 0.5 / float(self._fps):
+                raise _SeekMismatch(f"frame {idx} is at {t:.4f} s in the video, frames.csv says {want:.4f} s")
+            self._record(frame, t)
+            return True
+        self._note_start(frame)
+        assert self._start is not None
+        self._record(frame, self._ts(frame) - self._start)
         return True
+
+    @staticmethod
+    def _ts(frame: Any) -> float:
+        return float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time or 0.0)
+
+    def _note_start(self, frame: Any) -> None:
+        # Times count from the first decoded frame of the video (as ingest's).
+        if self._start is None:
+            self._start = self._ts(frame)
 
     def get(self, index: int) -> Any | None:
         """The PyAV frame ``index`` (None past the end)."""
@@ -226,7 +439,7 @@ class _FrameSource:
         self.released = max(self.released, below)
 
     def drain(self) -> None:
-        """Decode to the end (for the frame count and times) without holding anything."""
+        """Decode to the end of the range (for the frame count and times) without holding anything."""
         self.release(1 << 62)
         while self._decode_one():
             pass
@@ -533,15 +746,29 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         pending: list[Future[None]] = []
         mask_png: dict[int, bytes] = {}
         first_frame = 0
+        plan, plan_warnings = _plan_ranges(project.stage_dir("ingest"), table, len(videos))
+        warnings.extend(plan_warnings)
+        videos_out: list[dict[str, Any]] = []
         for vi, path in enumerate(videos):
+            rng = plan[vi]
+            if rng is None:
+                continue  # no frame of it listed (another chunk's video): not opened
+            video_first = first_frame if rng.first_frame is None else rng.first_frame
+            base = video_first + rng.start  # global number of the range's first frame
+            expect: dict[int, float] = {}
+            if rng.start > 0 and table is not None:
+                last = video_first + (rng.stop if rng.stop is not None else max(table.time_s, default=base))
+                expect = {g - video_first: table.time_s[g] for g in range(base, last + 1) if g in table.time_s}
+            written: list[str] = []
 
             def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
                 g = _build_geometry(camera, w, h, cfg, samples)
                 geometries[(w, h)] = g
                 return g
 
-            def write_key(local: int, frame: Any, geo: _Geometry, first: int = first_frame) -> None:
+            def write_key(local: int, frame: Any, geo: _Geometry, first: int = base, written: list[str] = written) -> None:
                 name = f"{first + local:06d}.jpg"
+                written.append(name)
                 key = id(geo)
                 if key not in mask_png:
                     ok, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
@@ -562,15 +789,40 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                     pending.pop(0).result()
                 pending.append(pool.submit(work))
 
-            source = _FrameSource(path)
-            progress.start(float(max(source.frame_count, 1)), f"key frames of {path.name}")
+            def select(seek: bool, path: Path = path, rng: _Range = rng, base: int = base, expect: dict[int, float] = expect,
+                       write_key: Any = write_key, geometry_for: Any = geometry_for) -> tuple[_VideoSelection, _FrameSource]:
+                source = _FrameSource(path, rng.start, rng.stop, expect, seek=seek)
+                if source.seek_warning:
+                    log.warning("%s", source.seek_warning)
+                    warnings.append(source.seek_warning)
+                progress.start(float(max(source.expected_frames, 1)), f"key frames of {path.name}")
+                try:
+                    return _select_in_video(source, base, geometry_for, cfg, table, write_key, progress), source
+                finally:
+                    source.close()
+
             try:
-                res = _select_in_video(source, first_frame, geometry_for, cfg, table, write_key, progress)
-            finally:
-                source.close()
+                res, source = select(seek=True)
+            except _SeekMismatch as exc:
+                # Identity lost inside the range: start this video over from
+                # its start, dropping what the attempt wrote.
+                for fut in pending:
+                    fut.result()
+                pending.clear()
+                for name in written:
+                    (tmp / "images" / name).unlink(missing_ok=True)
+                    (tmp / "masks" / f"{name}.png").unlink(missing_ok=True)
+                written.clear()
+                message = f"{path.name}: {exc} (seeked to frame {rng.start}); decoded from the video's start instead"
+                log.warning("%s", message)
+                warnings.append(message)
+                res, source = select(seek=False)
             for fut in pending:
                 fut.result()
             pending.clear()
+            videos_out.append({
+                "path": str(path), "first_frame": base, "last_frame": base + len(res.times) - 1, "seeked": source.seeked,
+            })
             warnings.extend(res.warnings)
             geo = geometries[(source.width, source.height)]
             matrix, image_size = geo.matrix, (source.width, source.height)
@@ -578,7 +830,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             total_frames += len(res.times)
             fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
             for kf in res.keyframes:
-                g = first_frame + kf.frame
+                g = base + kf.frame
                 t = table.time_s.get(g) if table is not None else None
                 t = res.times[kf.frame] if t is None else t
                 e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
@@ -593,12 +845,12 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 prev = kf.frame
             for gap in res.gaps:
                 t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
-                gaps_out.append({"video": str(path), "start_frame": first_frame + gap.start, "end_frame": first_frame + gap.end,
+                gaps_out.append({"video": str(path), "start_frame": base + gap.start, "end_frame": base + gap.end,
                                  "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
                 warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
             if len(res.keyframes) < 2:
                 warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
-            first_frame += len(res.times)
+            first_frame = base + len(res.times)
 
         (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, rows), encoding="utf-8")
         overlaps = [float(r[6]) for r in rows if r[6]]
@@ -616,6 +868,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
             },
             "frames": total_frames,
+            "videos": videos_out,
             "keyframes": len(rows),
             "measurements": measurements,
             "overlap_min": min(overlaps) if overlaps else None,
@@ -624,8 +877,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             "gaps": gaps_out,
             "seconds": round(seconds, 3),
         }
-        import json
-
         (tmp / "keyframes.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     summary = {
         "frames": total_frames,
@@ -646,7 +897,7 @@ STAGE = Stage(
     # Both may not apply (a plain video has no chessboards and no GNSS); the
     # pipeline then lets keyframes run on raw frames without positions.
     after=("calibrate", "ingest"),
-    reads=("calibration/camera.json", "ingest/frames.csv"),
+    reads=("calibration/camera.json", "ingest/frames.csv", "ingest/ingest.json"),
     inputs=_inputs,
     run=run,
 )

@@ -18,6 +18,14 @@ Decode-only runs and stage runs alternate (decode, stage, decode, stage, ...)
 in one process after one warm-up decode, so that the load of a shared machine
 hits both alike; the medians are printed, with the ratio of the medians
 (target <= 1.5).
+
+Then the seek figure (a chunk of a corridor run considers only its slice of
+the frames): the corridor's frames repeated ``--seek-repeat`` times at
+1920x1080 (a stand-in for a long recording), H.264 with an IDR frame every
+``--seek-gop`` frames (x264's default is 250), and the last ``--seek-fraction``
+of it decoded by the stage's frame source through a seek to the IDR before
+it, and from the video's start (frames before the range dropped), alternating;
+medians and their ratio.  ``--seek-only`` skips the first comparison.
 """
 
 from __future__ import annotations
@@ -80,12 +88,81 @@ def _as_1080p(camp: Path, work: Path) -> tuple[Path, Path]:
     return video, work / "camera.json"
 
 
+def _long_video(camp: Path, work: Path, repeat: int, gop: int) -> Path:
+    """The campaign's frames ``repeat`` times over at 1920x1080, an IDR frame every ``gop`` frames."""
+    from fractions import Fraction
+
+    with av.open(str(camp / "video.mp4")) as c:
+        stream = c.streams.video[0]
+        fps = Fraction(stream.average_rate or 30)
+        frames = [f.to_ndarray(format="bgr24") for f in c.decode(stream)]
+    video = work / f"long_g{gop}.mp4"
+    with av.open(str(video), "w") as out:
+        s = out.add_stream("libx264", rate=fps, options={"crf": "18", "preset": "veryfast", "g": str(gop)})
+        s.width, s.height, s.pix_fmt = 1920, 1080, "yuv420p"
+        k = 0
+        for _ in range(max(1, repeat)):
+            for img in frames:
+                vf = av.VideoFrame.from_ndarray(cv2.resize(img, (1920, 1080), interpolation=cv2.INTER_CUBIC), format="bgr24")
+                vf.pts, vf.time_base = k, 1 / fps
+                k += 1
+                for packet in s.encode(vf):
+                    out.mux(packet)
+        for packet in s.encode():
+            out.mux(packet)
+    return video
+
+
+def seek_figure(video: Path, fraction: float, runs: int) -> None:
+    """Print seconds to decode the last ``fraction`` of ``video`` through a seek and from its start."""
+    from railsight.stages.keyframes import _FrameSource
+
+    with av.open(str(video)) as c:
+        s = c.streams.video[0]
+        # Presentation times from the packets (no decoding), as ingest's video_time_s.
+        pts = sorted(p.pts for p in c.demux(s) if p.pts is not None)
+        tb, t0 = s.time_base, s.start_time or 0
+        times = [float((p - t0) * tb) for p in pts]
+        fps = float(s.average_rate)
+    n = len(times)
+    start, stop = int(round(n * (1 - fraction))), n - 1
+    expect = {i: times[i] for i in range(start, n)}
+
+    def decode(seek: bool) -> float:
+        t = time.perf_counter()
+        src = _FrameSource(video, start, stop, expect, seek=seek)
+        try:
+            if seek and not src.seeked:
+                raise SystemExit(f"the seek did not check out: {src.seek_warning}")
+            src.drain()
+            if len(src.times) != stop - start + 1:
+                raise SystemExit(f"decoded {len(src.times)} frames of the range, not {stop - start + 1}")
+        finally:
+            src.close()
+        return time.perf_counter() - t
+
+    decode(True)  # warm the file cache
+    seeks, froms = [], []
+    for _ in range(max(1, runs)):
+        seeks.append(decode(True))
+        froms.append(decode(False))
+    t_seek, t_from = statistics.median(seeks), statistics.median(froms)
+    print(f"seek figure: {video.name}, {n} frames ({n / fps:.1f} s); the last {fraction:.0%} = frames {start}..{stop}")
+    print("last part through the seek, s:   " + "  ".join(f"{x:.2f}" for x in seeks) + f"   median {t_seek:.2f}")
+    print("last part from the start, s:     " + "  ".join(f"{x:.2f}" for x in froms) + f"   median {t_from:.2f}")
+    print(f"ratio from-start / seek (medians): {t_from / t_seek:.2f}  (about 1 / {fraction:g} expected for a long video)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("campaign", nargs="?", type=Path, help="simulated campaign folder (default: simulate a short one)")
     ap.add_argument("--runs", type=int, default=3, help="timed runs of each (medians are reported)")
     ap.add_argument("--speed-kph", type=float, default=10.0, help="speed of the simulated corridor (no CAMPAIGN_DIR)")
     ap.add_argument("--length-m", type=float, default=20.0, help="length of the simulated corridor (no CAMPAIGN_DIR)")
+    ap.add_argument("--seek-only", action="store_true", help="only the seek figure")
+    ap.add_argument("--seek-repeat", type=int, default=4, help="the corridor's frames this many times over (seek figure)")
+    ap.add_argument("--seek-gop", type=int, default=30, help="frames from one IDR frame to the next (seek figure)")
+    ap.add_argument("--seek-fraction", type=float, default=0.2, help="the last part of the video decoded (seek figure)")
     args = ap.parse_args()
     from railsight.config import settings_for_inputs
     from railsight.pipeline import run_stage
@@ -100,6 +177,9 @@ def main() -> None:
 
         camp = work / "campaign"
         simulate_campaign(camp, campaign_spec("test-small", speed_kph=args.speed_kph, length_m=args.length_m, image_scale=0.5))
+    if args.seek_only:
+        seek_figure(_long_video(camp, work, args.seek_repeat, args.seek_gop), args.seek_fraction, args.runs)
+        return
     video, camera = _as_1080p(camp, work)
     settings = settings_for_inputs(video=[video], camera=camera)
     project = create_project(work / "project", settings)
@@ -119,6 +199,7 @@ def main() -> None:
     print("decode only (PyAV), s:  " + "  ".join(f"{x:.2f}" for x in dec) + f"   median {t_dec:.2f}")
     print("keyframes stage, s:     " + "  ".join(f"{x:.2f}" for x in stage) + f"   median {t_kf:.2f}")
     print(f"ratio keyframes / decode (medians): {t_kf / t_dec:.2f}  (target <= 1.5)")
+    seek_figure(_long_video(camp, work, args.seek_repeat, args.seek_gop), args.seek_fraction, args.runs)
 
 
 if __name__ == "__main__":

@@ -161,7 +161,10 @@ def _read_frames_csv(path: Path) -> _FrameTable | None:
                 except ValueError:
                     pass
             if row.get("video"):
-                table.video[f] = int(row["video"])
+                try:
+                    table.video[f] = int(row["video"])
+                except ValueError:
+                    raise InputError(f"{path}: bad video index {row['video']!r} of frame {f}", hint="rerun 'railsight ingest'") from None
     return table
 
 
@@ -757,8 +760,8 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             base = video_first + rng.start  # global number of the range's first frame
             expect: dict[int, float] = {}
             if rng.start > 0 and table is not None:
-                last = video_first + (rng.stop if rng.stop is not None else max(table.time_s, default=base))
-                expect = {g - video_first: table.time_s[g] for g in range(base, last + 1) if g in table.time_s}
+                # frames.csv's times of this video's listed frames, to check the seek by.
+                expect = {g - video_first: t for g, t in table.time_s.items() if table.video.get(g) == vi}
             written: list[str] = []
 
             def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:

@@ -122,7 +122,10 @@ def test_slice_is_entered_by_a_seek(full: tuple[Project, Settings, Path], tmp_pa
     a = _slice_start(full)
     b = a + 75
     chunk = _chunk(full, tmp_path / "chunk", a, b)
-    report = run_stage(stage_by_name("keyframes"), chunk, settings)
+    # A second video of which no frame is listed: never opened (it need not exist).
+    missing = str(tmp_path / "no_such_second_video.mp4")
+    two = settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"video": [*settings.inputs.video, missing]})})
+    report = run_stage(stage_by_name("keyframes"), chunk, two)
     assert not any("seek" in w for w in report.warnings), report.warnings
     rows, info = _keyframes(chunk)
     frames = [int(r["frame"]) for r in rows]

@@ -285,6 +285,11 @@ class _FrameSource:
         self.seeked = False
         self.seek_warning: str | None = None
         self._skip = 0
+        # Set by a seek that checks out: frame numbers from timestamps.
+        self._fps = Fraction(1)
+        self._tb = Fraction(1)
+        self._start_pts = 0
+        self._next = 0
         self._open()
         if start > 0 and seek:
             reason = self._seek()

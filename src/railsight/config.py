@@ -341,6 +341,12 @@ class DetectSettings(_Section):
     extend_m: float = Field(30.0, ge=0, description="follow a rail beyond its last window for up to this far while its head is found (m)")
     min_contrast: float = Field(10.0, ge=0, description="least rail-head contrast on a cross profile (grey levels)")
     link_gap_m: float = Field(2.0, gt=0, description="rail pieces whose ends are this close and aligned are chained (m)")
+    seam_tolerance_m: float = Field(
+        0.3, gt=0, le=2, description="chunked runs: two chunks' tracks are one when their centre lines meet at the cut this close; rail ends this close are spliced (m)"
+    )
+    seam_taper_m: float = Field(
+        2.0, ge=0, le=20, description="chunked runs: the small step between two chunks' copies of a rail is shared out over this length each side of the cut (m)"
+    )
     gauge_mm: float = Field(1435.0, gt=500, lt=2000, description="nominal track gauge (mm)")
     pair_tolerance_mm: float = Field(60.0, gt=0, description="rails are paired into a track when their gauge is within this of nominal (mm)")
     min_track_m: float = Field(2.0, gt=0, description="shortest paired stretch reported as a track (m)")

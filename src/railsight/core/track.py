@@ -754,21 +754,43 @@ class Defect:
 
 def defect_stretches(track: Track, deviation_mm: FloatArray, status: NDArray[np.str_], step_m: float) -> list[Defect]:
     """Consecutive gauge points not ``ok``, as stretches of the centre line (half a step beyond each end)."""
+    return defect_stretches_along(track.centerline, track.chainage_m, deviation_mm, status, step_m)
+
+
+def defect_stretches_along(
+    centerline: FloatArray, chainage_m: FloatArray, deviation_mm: FloatArray, status: NDArray[np.str_], step_m: float
+) -> list[Defect]:
+    """Consecutive gauge points not ``ok``, as stretches of a centre line (half a step beyond each end).
+
+    Parameters
+    ----------
+    centerline
+        ``(N, 2)`` centre line; ``chainage_m`` is measured along it from its first vertex.
+    chainage_m, deviation_mm, status
+        The gauge points in chainage order.
+    step_m
+        The gauge step (a stretch reaches half a step beyond its first and last point).
+
+    Returns
+    -------
+    list of Defect
+        One per run of consecutive points out of tolerance, with its worst status.
+    """
     import shapely
     from shapely.ops import substring
 
-    bad = status != "ok"
+    bad = np.asarray(status) != "ok"
     out: list[Defect] = []
     if not bad.any():
         return out
-    line = shapely.linestrings(track.centerline)
+    line = shapely.linestrings(np.asarray(centerline, float))
     idx = np.flatnonzero(bad)
     runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
     for run in runs:
         if run.size == 0:
             continue
-        c0 = float(track.chainage_m[run[0]])
-        c1 = float(track.chainage_m[run[-1]])
+        c0 = float(chainage_m[run[0]])
+        c1 = float(chainage_m[run[-1]])
         dev = deviation_mm[run]
         worst = max(status[run], key=STATUS_ORDER.index)
         geom = substring(line, max(0.0, c0 - 0.5 * step_m), min(line.length, c1 + 0.5 * step_m))

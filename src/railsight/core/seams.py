@@ -48,7 +48,7 @@ from railsight.errors import ParameterError
 FloatArray = NDArray[np.float64]
 
 __all__ = [
-    "CentreLine", "DefectLine", "GaugeTable", "MergeResult", "PathChainage", "RailLine", "SeamStats",
+    "CentreLine", "DefectLine", "GaugeTable", "MergeResult", "PathChainage", "Polyline", "RailLine", "SeamStats",
     "SeamTrack", "SideOffset", "TrackVectors", "merge_detections",
 ]
 
@@ -186,6 +186,67 @@ class MergeResult:
 
 
 # --------------------------------------------------------------------------- the path
+class Polyline:
+    """An ordered polyline with fast projection of many points on it (a KD-tree over its vertices).
+
+    GEOS projects one point at a time over every segment; a merged rail or a
+    corridor's path has tens of thousands of vertices and as many points to
+    project, so the nearest vertices (``k`` of them) are found first and
+    only their segments are tested.  The vertices must be dense compared to
+    the bends (a camera path, a rail: a vertex every metre or closer).
+    """
+
+    def __init__(self, xy: NDArray[Any], k: int = 4) -> None:
+        from scipy.spatial import cKDTree
+
+        p = np.asarray(xy, float)[:, :2]
+        keep = np.concatenate([[True], np.hypot(*np.diff(p, axis=0).T) > 1e-12])
+        self.xy = p[keep]
+        if len(self.xy) < 2:
+            raise ParameterError("a line needs two distinct points")
+        seg = np.diff(self.xy, axis=0)
+        self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self.unit = seg / self.seg_len[:, None]
+        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.length = float(self.s[-1])
+        self.k = min(k, len(self.xy))
+        self.tree = cKDTree(self.xy)
+
+    def locate(self, pts: NDArray[Any]) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+        """For each point: distance along the line of its foot, the foot, the unit direction there, and whether the foot is inside (not at an end)."""
+        q = np.asarray(pts, float).reshape(-1, 2)
+        n_seg = len(self.seg_len)
+        _, idx = self.tree.query(q, k=self.k)
+        idx = idx.reshape(len(q), -1)
+        best = np.full(len(q), np.inf)
+        s_best = np.zeros(len(q))
+        seg_best = np.zeros(len(q), np.int64)
+        for j in np.concatenate([idx - 1, idx], axis=1).T:
+            j = np.clip(j, 0, n_seg - 1)
+            t = np.clip(np.sum((q - self.xy[j]) * self.unit[j], axis=1), 0.0, self.seg_len[j])
+            foot = self.xy[j] + t[:, None] * self.unit[j]
+            d = np.hypot(*(q - foot).T)
+            better = d < best
+            best[better] = d[better]
+            s_best[better] = self.s[j[better]] + t[better]
+            seg_best[better] = j[better]
+        foot = self.at(s_best)
+        inside = (s_best > 1e-9) & (s_best < self.length - 1e-9)
+        return s_best, foot, self.unit[seg_best], inside
+
+    def at(self, s: NDArray[Any]) -> FloatArray:
+        """Points at these distances along the line (clamped to its ends)."""
+        s = np.asarray(s, float)
+        return np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], axis=-1)
+
+    def signed_offset(self, pts: NDArray[Any]) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Signed distance of the points from the line (positive: left of its direction) and whether their foot is inside it."""
+        q = np.asarray(pts, float).reshape(-1, 2)
+        _, foot, u, inside = self.locate(q)
+        r = q - foot
+        return u[:, 0] * r[:, 1] - u[:, 1] * r[:, 0], inside
+
+
 class PathChainage:
     """Chainage and signed lateral offset along the camera path (extended straight beyond both ends).
 
@@ -195,7 +256,7 @@ class PathChainage:
         ``(n, 2)`` camera positions ``(e, n)`` in travel order.
     extend_m
         The path is prolonged this far beyond each end along its end
-        directions, so lines reaching past the path's ends still project.
+        directions (in 1 m steps), so lines reaching past the path's ends still project.
 
     Raises
     ------
@@ -203,7 +264,7 @@ class PathChainage:
         Fewer than two distinct points, or non-finite values.
     """
 
-    def __init__(self, path_xy: NDArray[Any], extend_m: float = 1000.0) -> None:
+    def __init__(self, path_xy: NDArray[Any], extend_m: float = 200.0) -> None:
         xy = np.asarray(path_xy, float)
         if xy.ndim != 2 or xy.shape[1] != 2 or not np.all(np.isfinite(xy)):
             raise ParameterError(f"path_xy: expected an (n, 2) array of finite (e, n), got shape {xy.shape}")
@@ -213,31 +274,19 @@ class PathChainage:
             raise ParameterError("path_xy: needs at least two distinct positions", hint="the camera path comes from ingest/frames.csv")
         u0 = (xy[1] - xy[0]) / np.hypot(*(xy[1] - xy[0]))
         u1 = (xy[-1] - xy[-2]) / np.hypot(*(xy[-1] - xy[-2]))
-        self.extend_m = float(extend_m)
-        self.line = shapely.LineString(np.vstack([xy[0] - extend_m * u0, xy, xy[-1] + extend_m * u1]))
-        self.length_m = float(self.line.length) - 2.0 * extend_m
+        # Dense prolongations keep the vertex search local (see Polyline).
+        ext = np.arange(1.0, extend_m + 1e-9, 1.0)[:, None]
+        self.extend_m = float(ext[-1, 0]) if len(ext) else 0.0
+        self.poly = Polyline(np.vstack([xy[0] - ext[::-1] * u0, xy, xy[-1] + ext * u1]))
+        self.length_m = self.poly.length - 2.0 * self.extend_m
 
     def chainage(self, xy: NDArray[Any]) -> FloatArray:
         """Chainage (m from the path's first point) of the points' feet on the path."""
-        pts = shapely.points(np.asarray(xy, float).reshape(-1, 2))
-        return np.asarray(shapely.line_locate_point(self.line, pts), float) - self.extend_m
-
-    def tangent(self, chainage_m: NDArray[Any]) -> FloatArray:
-        """Unit direction of travel at these chainages."""
-        s = np.asarray(chainage_m, float) + self.extend_m
-        a = shapely.get_coordinates(shapely.line_interpolate_point(self.line, s - 0.5))
-        b = shapely.get_coordinates(shapely.line_interpolate_point(self.line, s + 0.5))
-        d = b - a
-        return d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+        return self.poly.locate(xy)[0] - self.extend_m
 
     def lateral(self, xy: NDArray[Any]) -> FloatArray:
         """Signed distance from the path (positive to the left of the direction of travel)."""
-        p = np.asarray(xy, float).reshape(-1, 2)
-        s = self.chainage(p)
-        foot = shapely.get_coordinates(shapely.line_interpolate_point(self.line, s + self.extend_m))
-        t = self.tangent(s)
-        r = p - foot
-        return t[:, 0] * r[:, 1] - t[:, 1] * r[:, 0]
+        return self.poly.signed_offset(xy)[0]
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -287,19 +336,6 @@ def _crossing(line: FloatArray, cut: Any) -> tuple[FloatArray, FloatArray] | Non
     d = b - a
     n = math.hypot(*d)
     return (p, d / n) if n > 0 else None
-
-
-def _signed_offsets(ref: FloatArray, pts: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Signed lateral distance of ``pts`` from the polyline ``ref`` (positive: left of its direction), and which fall inside it."""
-    foot, dist, inside = tc.nearest_on_polyline(ref, pts)
-    ls = shapely.LineString(ref)
-    s = shapely.line_locate_point(ls, shapely.points(foot))
-    a = shapely.get_coordinates(shapely.line_interpolate_point(ls, np.maximum(s - 0.25, 0.0)))
-    b = shapely.get_coordinates(shapely.line_interpolate_point(ls, np.minimum(s + 0.25, ls.length)))
-    t = b - a
-    r = pts - foot
-    sign = np.sign(t[:, 0] * r[:, 1] - t[:, 1] * r[:, 0])
-    return sign * dist, inside
 
 
 def _splice(a: FloatArray, b: FloatArray, taper_m: float) -> FloatArray:
@@ -397,7 +433,8 @@ def _orient(xy: FloatArray, path: PathChainage) -> tuple[FloatArray, bool]:
     return (xy[::-1].copy(), True) if s[1] < s[0] else (np.asarray(xy, float), False)
 
 
-def _prepare(vec: TrackVectors, core: Any, prev_cores: Sequence[Any], path: PathChainage, lead_m: float) -> _Chunk:
+def _prepare(vec: TrackVectors, core: Any, prev: Any | None, path: PathChainage, lead_m: float) -> _Chunk:
+    """Orient a chunk's lines along travel, clip them to its core; its gauge points in the core (``prev``: the previous core)."""
     rails: dict[tuple[int, str], list[FloatArray]] = {}
     centres: dict[int, list[FloatArray]] = {}
     for r in vec.rails:
@@ -427,10 +464,10 @@ def _prepare(vec: TrackVectors, core: Any, prev_cores: Sequence[Any], path: Path
         pts = shapely.points(np.asarray(g.xy, float)[:, :2])
         # A point on a cut belongs to the earlier chunk only.
         own = shapely.covers(core, pts)
-        for prev in prev_cores:
-            own &= ~shapely.covers(prev, pts)
+        in_prev = shapely.covers(prev, pts) if prev is not None else np.zeros(len(g), bool)
+        own &= ~in_prev
         # The points within a step before the cut may continue the earlier chunk's series evenly.
-        lead = ~own & (shapely.covers(prev_cores[-1], pts) if prev_cores else False) & (shapely.distance(core, pts) <= lead_m)
+        lead = ~own & in_prev & (shapely.distance(core, pts) <= lead_m)
         g = g.take(own | lead)
         lead = lead[own | lead]
     return _Chunk(rails, centres, rails_core, centres_core, g, lead)
@@ -467,7 +504,7 @@ def _side_offset(a_lines: list[FloatArray], b_lines: list[FloatArray], cut: Any,
     vals, where = [], []
     for a in a_lines:
         for b in b_lines:
-            off, inside = _signed_offsets(a, b)
+            off, inside = Polyline(a).signed_offset(b)
             vals.append(off[inside])
             where.append(b[inside])
     v = np.concatenate(vals) if vals else np.zeros(0)
@@ -535,7 +572,7 @@ def merge_detections(
     if len(chunks) != len(cores):
         raise ParameterError(f"{len(chunks)} chunk detections but {len(cores)} core polygons", hint="give one core per chunk, in travel order")
     path = PathChainage(path_xy)
-    prepared = [_prepare(vec, core, cores[:i], path, gauge_step_m) for i, (vec, core) in enumerate(zip(chunks, cores, strict=True))]
+    prepared = [_prepare(vec, core, cores[i - 1] if i else None, path, gauge_step_m) for i, (vec, core) in enumerate(zip(chunks, cores, strict=True))]
     warnings: list[str] = []
     uf = _UnionFind()
     for i, ch in enumerate(prepared):
@@ -634,10 +671,9 @@ def merge_detections(
             continue
         # Chainage runs along the merged centre line, across any gap in it (bridged straight).
         chain = np.vstack(centre)
-        chain = chain[np.concatenate([[True], np.hypot(*np.diff(chain, axis=0).T) > 1e-9])]
-        if len(chain) < 2:
+        if len(chain) < 2 or _length(chain) <= 0:
             continue
-        line = shapely.LineString(chain)
+        line = Polyline(chain)
         # Chunk by chunk in travel order: each chunk's own points (its core), the next chunk's
         # series starting at its point nearest one step after the last one kept, so the
         # steps stay near the gauge step across a seam and no stretch is measured twice.
@@ -651,7 +687,7 @@ def merge_detections(
             sel = np.flatnonzero(np.asarray(gt.track_id) == t)
             if not sel.size:
                 continue
-            ch_c = np.asarray(shapely.line_locate_point(line, shapely.points(gt.xy[sel, :2])), float)
+            ch_c = line.locate(gt.xy[sel, :2])[0]
             order = np.argsort(ch_c, kind="stable")
             take = []
             for k in order:
@@ -668,13 +704,13 @@ def merge_detections(
         idx = np.argsort(ch, kind="stable")
         gtab = gtab.take(idx)
         gch = ch[idx]
-        gtab.xy = shapely.get_coordinates(shapely.line_interpolate_point(line, gch))
+        gtab.xy = line.at(gch)
         gtab.chainage_m = gch
         gtab.track_id = np.full(len(idx), g, np.int64)
         status = np.asarray(gtab.status).astype(str)
         gtab.status = status.astype(object)
         out.gauge = _concat_gauge(out.gauge, gtab)
-        for d in tc.defect_stretches_along(chain, gch, np.asarray(gtab.deviation_mm, float), status, gauge_step_m):
+        for d in tc.defect_stretches_along(line.xy, gch, np.asarray(gtab.deviation_mm, float), status, gauge_step_m):
             out.defects.append(DefectLine(d.line, g, d.from_m, d.to_m, d.max_deviation_mm, d.status))
     return MergeResult(out, seams, warnings, members)
 

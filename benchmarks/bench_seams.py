@@ -32,8 +32,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from shapely.geometry import Polygon  # noqa: E402
-
 from railsight.core import seams as sm  # noqa: E402
 
 HALF = (1.435 + 0.072) / 2
@@ -58,33 +56,13 @@ def corridor(length_m: float, step: float = 0.25) -> tuple[np.ndarray, np.ndarra
     return s, xy + [600_000.0, 5_000_000.0], np.stack([-np.sin(h), np.cos(h)], axis=1)
 
 
-def core_polygon(path_xy: np.ndarray, from_m: float, to_m: float, half_width_m: float) -> Polygon:
-    """Corridor between two chainages, ±``half_width_m``, closed by perpendicular cuts (extended straight beyond the ends)."""
-    seg = np.diff(path_xy, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
-    u = seg / np.hypot(*seg.T)[:, None]
-    nseg = np.stack([-u[:, 1], u[:, 0]], axis=1)
-
-    def cut(c: float) -> tuple[np.ndarray, np.ndarray]:
-        i = int(np.clip(np.searchsorted(s, c, side="right") - 1, 0, len(seg) - 1))
-        p = path_xy[i] + (c - s[i]) * u[i]
-        return p + half_width_m * nseg[i], p - half_width_m * nseg[i]
-
-    inner = np.flatnonzero((s > from_m) & (s < to_m))
-    vn = nseg[np.clip(inner - 1, 0, len(seg) - 1)] + nseg[np.clip(inner, 0, len(seg) - 1)]
-    vn /= np.hypot(*vn.T)[:, None]
-    l0, r0 = cut(from_m)
-    l1, r1 = cut(to_m)
-    return Polygon(np.vstack([[l0], path_xy[inner] + half_width_m * vn, [l1, r1], (path_xy[inner] - half_width_m * vn)[::-1], [r0]]))
-
-
 def make(length_m: float, chunk_m: float, overlap_m: float, shift_m: float, seed: int):  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(seed)
     s, xy, nrm = corridor(length_m)
     path = xy[::4]  # camera positions every metre
     cuts = np.arange(chunk_m, length_m - 0.5 * chunk_m, chunk_m)
     bounds = np.concatenate([[-50.0], cuts, [length_m + 50.0]])
-    cores = [core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
+    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
     shifts = rng.normal(0.0, shift_m, (len(cores), 2))
     chunks = []
     for c in range(len(cores)):

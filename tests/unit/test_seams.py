@@ -70,37 +70,6 @@ class Line:
         return np.array([-math.sin(h), math.cos(h)])
 
 
-def core_polygon(path_xy: np.ndarray, from_m: float, to_m: float, half_width_m: float) -> Polygon:
-    """The corridor between two chainages of the path, ±``half_width_m``, closed by cut lines perpendicular to it.
-
-    Beyond the path's ends it is prolonged straight.  The cut points are
-    computed by one function of the chainage, so neighbouring cores share
-    their cut edge exactly.
-    """
-    xy = np.asarray(path_xy, float)
-    seg = np.diff(xy, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
-    u = seg / np.hypot(*seg.T)[:, None]
-    nseg = np.stack([-u[:, 1], u[:, 0]], axis=1)
-
-    def cut(c: float) -> tuple[np.ndarray, np.ndarray]:
-        i = int(np.clip(np.searchsorted(s, c, side="right") - 1, 0, len(seg) - 1))
-        p = xy[i] + (c - s[i]) * u[i]
-        return p + half_width_m * nseg[i], p - half_width_m * nseg[i]
-
-    inner = np.flatnonzero((s > from_m) & (s < to_m))
-    vn = []
-    for i in inner:
-        n = nseg[max(i - 1, 0)] + nseg[min(i, len(seg) - 1)]
-        vn.append(n / np.hypot(*n))
-    vn = np.asarray(vn).reshape(-1, 2)
-    l0, r0 = cut(from_m)
-    l1, r1 = cut(to_m)
-    left = [l0, *(xy[inner] + half_width_m * vn), l1]
-    right = [r1, *(xy[inner] - half_width_m * vn)[::-1], r0]
-    return Polygon(np.vstack([left, right]))
-
-
 @dataclass
 class Campaign:
     line: Line
@@ -120,7 +89,7 @@ def campaign(kappa: float, seed: int = 0) -> Campaign:
     line = Line(kappa)
     path_xy = line.at(np.arange(0.0, LENGTH + 0.5, 1.0))
     bounds = [-50.0, *CUTS, LENGTH + 50.0]
-    cores = [core_polygon(path_xy, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
+    cores = [sm.core_polygon(path_xy, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
     chunks = []
     for c in range(3):
         a, b = max(0.0, bounds[c] - OVERLAP), min(LENGTH, bounds[c + 1] + OVERLAP)
@@ -429,3 +398,17 @@ def test_empty_layers_round_trip(tmp_path: Path) -> None:
     res = merge_chunk_detections(gpkgs, camp.cores, camp.path_xy, tmp_path / "detect", CRS, Settings())
     assert res.summary["tracks"] == 0
     assert _fields(tmp_path / "detect/rails.gpkg") == _fields(gpkgs[0])
+
+
+@pytest.mark.parametrize("kappa", [0.0, -1.0 / 300.0])
+def test_core_polygons_tile_the_corridor(kappa: float) -> None:
+    path = Line(kappa).at(np.arange(0.0, LENGTH + 0.5, 1.0))
+    bounds = [-50.0, 137.3, 402.0, LENGTH + 50.0]
+    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
+    assert all(c.is_valid for c in cores)
+    for a, b in zip(cores, cores[1:], strict=False):
+        shared = a.intersection(b)
+        assert shared.area < 1e-6 and shared.length == pytest.approx(60.0, abs=1e-6)  # one 60 m cut line, no overlap
+    corridor = shapely.LineString(path).buffer(25.0, cap_style="flat")
+    assert shapely.union_all(cores).covers(corridor)
+    assert sum(c.area for c in cores) == pytest.approx(shapely.union_all(cores).area, rel=1e-9)

@@ -521,11 +521,15 @@ def _prepare(vec: TrackVectors, core: Any, prev: Any | None, path: PathChainage,
     return _Chunk(rails, centres, rails_core, centres_core, g, lead)
 
 
-def _node_start(ch: _Chunk, track: int, path: PathChainage) -> float | None:
+def _node_start(ch: _Chunk, track: int, path: PathChainage) -> tuple[float, float] | None:
+    """Chainage and distance from the path where a chunk's track begins (in its core)."""
     lines = list(ch.centres_core.get(track, [])) + [x for (t, _), v in ch.rails_core.items() if t == track for x in v]
     if not lines:
         return None
-    return float(min(path.chainage(x[[0, -1]]).min() for x in lines))
+    firsts = np.array([x[0] for x in lines])
+    s = path.chainage(firsts)
+    i = int(np.argmin(s))
+    return float(s[i]), float(abs(path.lateral(firsts[i : i + 1])[0]))
 
 
 def _ends(ch: _Chunk, track: int, path: PathChainage) -> tuple[FloatArray, float, FloatArray, float] | None:
@@ -683,12 +687,20 @@ def merge_detections(
     groups: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for node in uf.parent:
         groups.setdefault(uf.find(node), []).append(node)
-    starts = []
+    pending = []
     for root, nodes in groups.items():
         s = [x for x in (_node_start(prepared[c], t, path) for c, t in nodes) if x is not None]
         if s:
-            starts.append((min(s), root))
-    gid_of_root = {root: k for k, (_, root) in enumerate(sorted(starts))}
+            pending.append((*min(s), root))
+    pending.sort()
+    order = []
+    while pending:
+        # Tracks that begin within a link gap of each other begin together: the one nearest the path first.
+        near = [p for p in pending if p[0] <= pending[0][0] + link_gap_m]
+        pick = min(near, key=lambda p: (p[1], p[0]))
+        order.append(pick[2])
+        pending.remove(pick)
+    gid_of_root = {root: k for k, root in enumerate(order)}
     gid = {node: gid_of_root[uf.find(node)] for node in uf.parent if uf.find(node) in gid_of_root}
     members = {g: sorted(n for n, h in gid.items() if h == g) for g in range(len(gid_of_root))}
 

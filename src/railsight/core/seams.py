@@ -713,6 +713,8 @@ def merge_detections(
             if (ta_, side) in a.rails and (tb_, side) in b.rails
         ]
         seams[seam_i].matched.append(SeamTrack(gid[(seam_i, ta_)], (ta_, tb_), off, sides))
+    for seam in seams:
+        seam.matched.sort(key=lambda t: t.track_id)
 
     out = TrackVectors()
     for g in range(len(gid_of_root)):

@@ -412,3 +412,57 @@ def test_core_polygons_tile_the_corridor(kappa: float) -> None:
     corridor = shapely.LineString(path).buffer(25.0, cap_style="flat")
     assert shapely.union_all(cores).covers(corridor)
     assert sum(c.area for c in cores) == pytest.approx(shapely.union_all(cores).area, rel=1e-9)
+
+
+# --------------------------------------------------------------------------- properties
+from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
+from hypothesis import strategies as hs  # noqa: E402
+
+
+# Derandomized, no shrinking: the same examples every run, and a failure reports at once (shrinking one took minutes).
+@settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow], phases=[Phase.generate])
+@given(
+    kappa=hs.sampled_from([0.0, 1.0 / 300.0, -1.0 / 500.0]),
+    cuts=hs.lists(hs.floats(30.0, 270.0), min_size=1, max_size=3).map(sorted).filter(lambda c: np.all(np.diff(c) > 25.0)),
+    data=hs.data(),
+)
+def test_any_cuts_shifts_and_directions_merge_into_one_track(kappa: float, cuts: list[float], data: hs.DataObject) -> None:
+    length = 300.0
+    line = Line(kappa)
+    path = line.at(np.arange(0.0, length + 0.5, 1.0))
+    bounds = [-50.0, *cuts, length + 50.0]
+    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
+    chunks = []
+    for c in range(len(cores)):
+        shift = np.array([data.draw(hs.floats(-0.03, 0.03)), data.draw(hs.floats(-0.03, 0.03))])
+        reverse = data.draw(hs.booleans())
+        tid = data.draw(hs.integers(0, 99))
+        margin = data.draw(hs.floats(5.0, 12.0))
+        a, b = max(0.0, bounds[c] - margin), min(length, bounds[c + 1] + margin)
+        s = np.linspace(a, b, int(round((b - a) / 0.25)) + 1)
+        vec = sm.TrackVectors()
+        for side, sign in (("left", 1.0), ("right", -1.0)):
+            xy = line.at(s, sign * HALF) + shift
+            vec.rails.append(sm.RailLine(xy[::-1], tid, {"left": "right", "right": "left"}[side]) if reverse else sm.RailLine(xy, tid, side))
+        centre = line.at(s) + shift
+        vec.centerlines.append(sm.CentreLine(centre[::-1] if reverse else centre, tid))
+        off = data.draw(hs.floats(0.0, 0.99))
+        sg = (b - off - np.arange(0.0, b - a - off, STEP)) if reverse else (a + off + np.arange(0.0, b - a - off, STEP))
+        gmm = np.full(len(sg), 1435.0)
+        vec.gauge = sm.GaugeTable(line.at(sg) + shift, np.full(len(sg), tid, np.int64), np.abs(sg - (b if reverse else a)), gmm, gmm - 1435.0, np.full(len(sg), "ok", dtype=object))
+        chunks.append(vec)
+    res = sm.merge_detections(chunks, cores, path, gauge_step_m=STEP)
+    assert not res.warnings and list(res.members) == [0]
+    pc = sm.PathChainage(path)
+    assert sorted((r.track_id, r.side) for r in res.vectors.rails) == [(0, "left"), (0, "right")]
+    for r in res.vectors.rails:
+        s = pc.chainage(r.coords)
+        assert np.all(np.diff(s) > 0) and _steps(r.coords).max() < 0.5
+        assert s[0] == pytest.approx(0.0, abs=0.05) and s[-1] == pytest.approx(length, abs=0.05)
+        want = HALF if r.side == "left" else -HALF
+        assert np.abs(pc.lateral(r.coords) - want).max() < 0.045
+    ch = res.vectors.gauge.chainage_m
+    steps = np.diff(ch)
+    assert np.all(steps >= 0.5 * STEP - 1e-6) and np.all(steps <= 1.5 * STEP + 1e-6)
+    assert abs(len(ch) - length) <= len(cuts) + 1
+    assert not res.vectors.defects

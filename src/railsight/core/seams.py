@@ -349,6 +349,19 @@ def _lines_of(geom: Any) -> list[FloatArray]:
     return out
 
 
+def _dedupe(xy: FloatArray, eps: float = 0.01) -> FloatArray:
+    """Drop vertices within ``eps`` of the one kept before them (a cut through or next to a vertex leaves near-duplicates)."""
+    if len(xy) < 2:
+        return xy
+    keep = [0]
+    for i in range(1, len(xy)):
+        if math.hypot(*(xy[i] - xy[keep[-1]])) > eps:
+            keep.append(i)
+    if keep[-1] != len(xy) - 1 and len(keep) > 1:
+        keep[-1] = len(xy) - 1  # keep the true end (on the cut)
+    return xy[keep]
+
+
 def _length(xy: FloatArray) -> float:
     return float(np.sum(np.hypot(*np.diff(xy, axis=0).T))) if len(xy) > 1 else 0.0
 
@@ -501,7 +514,9 @@ def _prepare(vec: TrackVectors, core: Any, prev: Any | None, path: PathChainage,
         out = []
         for xy in lines:
             for part in _lines_of(shapely.intersection(shapely.LineString(xy), core)):
-                out.append(_orient(part, path)[0])
+                part = _dedupe(part)
+                if len(part) >= 2:
+                    out.append(_orient(part, path)[0])
         return out
 
     rails_core = {k: v for k, v in ((k, clip(v)) for k, v in rails.items()) if v}
@@ -753,7 +768,7 @@ def merge_detections(
             order = np.argsort(ch_c, kind="stable")
             take = []
             for k in order:
-                if ch_c[k] < last + 0.5 * gauge_step_m or (lead[sel[k]] and last == -math.inf):
+                if ch_c[k] < last + 0.5 * gauge_step_m - 1e-6 or (lead[sel[k]] and last == -math.inf):
                     continue
                 take.append(int(k))
                 last = float(ch_c[k])

@@ -457,25 +457,6 @@ def _join(pieces: list[_Piece], path: PathChainage, tolerance_m: float, link_gap
     return out
 
 
-class _UnionFind:
-    def __init__(self) -> None:
-        self.parent: dict[tuple[int, int], tuple[int, int]] = {}
-
-    def add(self, x: tuple[int, int]) -> None:
-        self.parent.setdefault(x, x)
-
-    def find(self, x: tuple[int, int]) -> tuple[int, int]:
-        while self.parent[x] != x:
-            self.parent[x] = self.parent[self.parent[x]]
-            x = self.parent[x]
-        return x
-
-    def union(self, a: tuple[int, int], b: tuple[int, int]) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[rb] = ra
-
-
 # --------------------------------------------------------------------------- per chunk
 @dataclass
 class _Chunk:
@@ -641,7 +622,9 @@ def merge_detections(
     path = PathChainage(path_xy)
     prepared = [_prepare(vec, core, cores[i - 1] if i else None, path, gauge_step_m) for i, (vec, core) in enumerate(zip(chunks, cores, strict=True))]
     warnings: list[str] = []
-    uf = _UnionFind()
+    from scipy.cluster.hierarchy import DisjointSet
+
+    uf: DisjointSet = DisjointSet()  # over (chunk, the chunk's track id)
     for i, ch in enumerate(prepared):
         for t in set(ch.centres_core) | {t for t, _ in ch.rails_core}:
             uf.add((i, t))
@@ -688,10 +671,10 @@ def merge_detections(
         for ta_, tb_, off in pairs:
             uf.add((i, ta_))
             uf.add((i + 1, tb_))
-            uf.union((i, ta_), (i + 1, tb_))
+            uf.merge((i, ta_), (i + 1, tb_))
             matched_pairs.append((i, ta_, tb_, off))
-        ended = sorted(t for t in cross_a if t not in used_a and (i, t) in uf.parent)
-        started = sorted(t for t in cross_b if t not in used_b and (i + 1, t) in uf.parent)
+        ended = sorted(t for t in cross_a if t not in used_a and (i, t) in uf)
+        started = sorted(t for t in cross_b if t not in used_b and (i + 1, t) in uf)
         for t in ended:
             warnings.append(f"seam {i} (chunks {i}/{i + 1}): track {t} of chunk {i} reaches the cut with no continuation in chunk {i + 1}")
         for t in started:
@@ -699,9 +682,7 @@ def merge_detections(
         seams.append(SeamStats(i, (i, i + 1), s_cut, [], ended, started))
 
     # Global ids in order of first appearance along the path.
-    groups: dict[tuple[int, int], list[tuple[int, int]]] = {}
-    for node in uf.parent:
-        groups.setdefault(uf.find(node), []).append(node)
+    groups = {uf[next(iter(sub))]: sorted(sub) for sub in uf.subsets()}
     pending = []
     for root, nodes in groups.items():
         s = [x for x in (_node_start(prepared[c], t, path) for c, t in nodes) if x is not None]
@@ -716,7 +697,7 @@ def merge_detections(
         order.append(pick[2])
         pending.remove(pick)
     gid_of_root = {root: k for k, root in enumerate(order)}
-    gid = {node: gid_of_root[uf.find(node)] for node in uf.parent if uf.find(node) in gid_of_root}
+    gid = {node: gid_of_root[uf[node]] for node in uf if uf[node] in gid_of_root}
     members = {g: sorted(n for n, h in gid.items() if h == g) for g in range(len(gid_of_root))}
 
     for seam_i, ta_, tb_, off in matched_pairs:

@@ -811,7 +811,20 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
 
 
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
-    """Detect rails and gauge on the project's orthophoto into ``detect/``."""
+    """Detect rails and gauge on the project's orthophoto into ``detect/``.
+
+    In a project mapped in chunks, join the chunks' rails across the seams
+    instead (:func:`merge_chunk_detections`).
+    """
+    from railsight.stages.chunks import chunk_plan, chunk_results, read_cores
+
+    if chunk_plan(project, settings) is not None:
+        cores, path_xy = read_cores(project, settings.project.crs)
+        done = [r for r in chunk_results(project) if r.status == "done"]
+        return merge_chunk_detections(
+            [r.root / "detect" / "rails.gpkg" for r in done], [cores[r.index] for r in done], path_xy,
+            project.stage_dir(STAGE.folder), settings.project.crs, settings, ortho=_ortho_path(project),
+        )
     ortho = _ortho_path(project)
     if not ortho.is_file():
         raise ProjectError(f"{ortho}: no orthophoto", hint=f"run 'railsight run {project.root} --until ortho' first")
@@ -826,9 +839,10 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
 def _applies(project: Project, settings: Settings) -> str | None:
     """No orthophoto (no georeferenced model), nothing to detect in; an ortho already in place is used."""
+    from railsight.stages.chunks import chunk_plan
     from railsight.stages.ortho import STAGE as ORTHO
 
-    if _ortho_path(project).is_file():
+    if _ortho_path(project).is_file() or chunk_plan(project, settings) is not None:
         return None
     reason = ORTHO.applies(project, settings)
     return f"no orthophoto ({reason})" if reason else None
@@ -838,8 +852,9 @@ STAGE = Stage(
     name="detect",
     folder="detect",
     section="detect",
-    after=("ortho",),
-    reads=("ortho/ortho.tif",),
+    # chunks: in a project mapped in chunks, the chunks' rails are joined.
+    after=("ortho", "chunks"),
+    reads=("ortho/ortho.tif", "chunks/summary.json", "chunks/cores.gpkg"),
     inputs=_inputs,
     run=run,
     applies=_applies,

@@ -9,7 +9,7 @@ For each length a synthetic chunked corridor is written once (cached in
 each chunk's ortho (RGBA: a world texture, so neighbours agree) and DSM cover
 the track ±4 m from ``--overlap-m``/2 before its first cut to as far after its
 last, as COGs written block by block.  Cores are the path ±30 m between the cuts
-(:func:`railsight.core.mosaic.core_polygon`).  Each mosaic run is a fresh
+(:func:`railsight.core.chunking.core_polygon`).  Each mosaic run is a fresh
 subprocess so that its peak resident memory (``getrusage`` max RSS) is its own.
 
 Printed per length: seconds, seconds per km of corridor, megapixels of
@@ -66,7 +66,7 @@ def _prepare(work: Path, length: float, gsd: float, chunk_m: float, overlap_m: f
     from affine import Affine
     from rasterio.features import rasterize
 
-    from railsight.core.mosaic import core_polygon
+    from railsight.core.chunking import core_polygon
     from railsight.io.cog import CogWriter, RasterSpec
     from railsight.stages.ortho import DSM_NODATA
 
@@ -113,7 +113,7 @@ def _prepare(work: Path, length: float, gsd: float, chunk_m: float, overlap_m: f
 
 def _child(root: str, length: float, gsd: float, chunk_m: float) -> None:
     from railsight.config import settings_from_mapping
-    from railsight.core.mosaic import core_polygon
+    from railsight.core.chunking import core_polygon
     from railsight.stages.ortho import mosaic_chunks
 
     cuts = _cuts(length, chunk_m)

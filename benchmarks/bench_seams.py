@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from railsight.core import seams as sm  # noqa: E402
+from railsight.core.chunking import core_polygon  # noqa: E402
 
 HALF = (1.435 + 0.072) / 2
 TRACKS = (0.0, 4.5)  # lateral offsets of the two tracks from the camera path (m)
@@ -62,7 +63,7 @@ def make(length_m: float, chunk_m: float, overlap_m: float, shift_m: float, seed
     path = xy[::4]  # camera positions every metre
     cuts = np.arange(chunk_m, length_m - 0.5 * chunk_m, chunk_m)
     bounds = np.concatenate([[-50.0], cuts, [length_m + 50.0]])
-    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
+    cores = [core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
     shifts = rng.normal(0.0, shift_m, (len(cores), 2))
     chunks = []
     for c in range(len(cores)):

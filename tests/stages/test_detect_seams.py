@@ -23,6 +23,7 @@ from rasterio.transform import Affine
 
 from railsight.config import Settings
 from railsight.core import seams as sm
+from railsight.core.chunking import core_polygon
 from railsight.io.layers import read_layer
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.ortho import OrthoSpec, ortho_truth, score_detection, write_ortho
@@ -47,7 +48,7 @@ def merged(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object, np.n
     truth = ortho_truth(world, OrthoSpec(S0, S1))
     path = truth.centerlines[0][::5]  # the camera path: along track 0, a point every 0.5 m
     bounds = [S0 - 50.0, *CUTS, S1 + 50.0]
-    cores = [sm.core_polygon(path, b0 - S0, b1 - S0, 30.0) for b0, b1 in zip(bounds, bounds[1:], strict=False)]
+    cores = [core_polygon(path, b0 - S0, b1 - S0, 30.0) for b0, b1 in zip(bounds, bounds[1:], strict=False)]
     gpkgs = []
     for c in range(3):
         lo, hi = max(S0, bounds[c] - MARGIN), min(S1, bounds[c + 1] + MARGIN)

@@ -23,7 +23,8 @@ from affine import Affine
 from rasterio.features import rasterize
 
 from railsight.config import Settings, settings_from_mapping
-from railsight.core.mosaic import align_grids, core_polygon, select_sources
+from railsight.core.chunking import core_polygon
+from railsight.core.mosaic import align_grids, select_sources
 from railsight.errors import ProcessingError
 from railsight.io.cog import CogWriter, RasterSpec
 from railsight.stages.ortho import DSM_NODATA, mosaic_chunks

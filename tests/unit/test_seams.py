@@ -25,6 +25,7 @@ from shapely.geometry import Polygon
 
 from railsight.config import DetectSettings, Settings
 from railsight.core import seams as sm
+from railsight.core.chunking import core_polygon
 from railsight.core import track as tc
 from railsight.errors import ParameterError, ProjectError
 from railsight.io.geotiff import write_geotiff
@@ -89,7 +90,7 @@ def campaign(kappa: float, seed: int = 0) -> Campaign:
     line = Line(kappa)
     path_xy = line.at(np.arange(0.0, LENGTH + 0.5, 1.0))
     bounds = [-50.0, *CUTS, LENGTH + 50.0]
-    cores = [sm.core_polygon(path_xy, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
+    cores = [core_polygon(path_xy, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
     chunks = []
     for c in range(3):
         a, b = max(0.0, bounds[c] - OVERLAP), min(LENGTH, bounds[c + 1] + OVERLAP)
@@ -404,7 +405,7 @@ def test_empty_layers_round_trip(tmp_path: Path) -> None:
 def test_core_polygons_tile_the_corridor(kappa: float) -> None:
     path = Line(kappa).at(np.arange(0.0, LENGTH + 0.5, 1.0))
     bounds = [-50.0, 137.3, 402.0, LENGTH + 50.0]
-    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
+    cores = [core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(3)]
     assert all(c.is_valid for c in cores)
     for a, b in zip(cores, cores[1:], strict=False):
         shared = a.intersection(b)
@@ -431,7 +432,7 @@ def test_any_cuts_shifts_and_directions_merge_into_one_track(kappa: float, cuts:
     line = Line(kappa)
     path = line.at(np.arange(0.0, length + 0.5, 1.0))
     bounds = [-50.0, *cuts, length + 50.0]
-    cores = [sm.core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
+    cores = [core_polygon(path, bounds[i], bounds[i + 1], 30.0) for i in range(len(bounds) - 1)]
     chunks = []
     for c in range(len(cores)):
         shift = np.array([data.draw(hs.floats(-0.03, 0.03)), data.draw(hs.floats(-0.03, 0.03))])

@@ -26,7 +26,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-__all__ = ["CampaignPath", "ChunkSpan", "campaign_path", "core_polygons", "plan_chunks"]
+__all__ = ["CampaignPath", "ChunkSpan", "campaign_path", "core_polygon", "core_polygons", "plan_chunks"]
 
 FloatArray = NDArray[np.float64]
 
@@ -257,6 +257,60 @@ def plan_chunks(
     return chunks
 
 
+def core_polygon(
+    path_xy: NDArray[np.float64] | CampaignPath,
+    from_m: float,
+    to_m: float,
+    half_width_m: float,
+    extend_m: float = 50.0,
+    step_m: float = 1.0,
+) -> shapely.Polygon:
+    """The corridor between two cut lines across the path: a chunk's core.
+
+    Each cut is perpendicular to the path at its chainage (the direction of
+    travel over a 2 m chord, so GNSS noise does not tilt it), and the sides
+    are the path offset by ``half_width_m``; two cores sharing a cut
+    chainage share that edge exactly.  A cut at or before the path's start
+    (at or after its end) moves ``extend_m`` beyond it, straight on.
+
+    Parameters
+    ----------
+    path_xy
+        The path, ``(n, 2)`` (e, n) in travel order, or a :class:`CampaignPath`.
+    from_m, to_m
+        Chainages of the two cuts (m), ``from_m < to_m``.
+    half_width_m
+        Half width of the corridor (m); keep it below the smallest curve radius.
+    extend_m
+        How far the end cores run on beyond the path (m).
+    step_m
+        Vertex spacing of the sides (m).
+
+    Raises
+    ------
+    ValueError
+        An empty core (``to_m <= from_m``).
+    """
+    path = path_xy if isinstance(path_xy, CampaignPath) else campaign_path(path_xy[:, 0], path_xy[:, 1])[0]
+    first, last = float(path.chainage[0]), float(path.chainage[-1])
+    a = from_m if from_m > first else first - extend_m
+    b = to_m if to_m < last else last + extend_m
+    if not b > a:
+        raise ValueError(f"core from {from_m} m to {to_m} m is empty")
+    inner = np.arange(math.floor(a / step_m) * step_m + step_m, b, step_m)
+    s = np.concatenate([[a], inner[inner < b - 1e-6], [b]])
+    p = path.point_at(s).reshape(-1, 2)
+    d = np.array([path.direction_at(float(v)) for v in s])
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1)  # left of travel
+    ring = np.concatenate([p + half_width_m * normal, (p - half_width_m * normal)[::-1]])
+    poly = shapely.Polygon(ring)
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+        if not isinstance(poly, shapely.Polygon):
+            poly = max(shapely.get_parts(poly), key=lambda g: g.area)
+    return poly
+
+
 def core_polygons(
     path: CampaignPath,
     chunks: list[ChunkSpan],
@@ -264,55 +318,18 @@ def core_polygons(
     extend_m: float,
     step_m: float = 1.0,
 ) -> list[shapely.Polygon | None]:
-    """The core of each ``track`` chunk: the corridor between its two cut lines.
+    """The core of each ``track`` chunk (:func:`core_polygon` between its cuts); None for ``no_gnss`` chunks.
 
-    The corridor is the path offset by ``half_width_m`` either side; each
-    cut line is perpendicular to the path at the cut's chainage, and
-    neighbouring cores share it exactly (the same two points), so the cores
-    tile the corridor without gaps or overlaps.  The first and the last core
-    run on ``extend_m`` beyond the path's ends.
-
-    Parameters
-    ----------
-    path
-        The campaign's camera path.
-    chunks
-        The plan (:func:`plan_chunks`).
-    half_width_m
-        Half width of the corridor (m); keep it below the smallest curve
-        radius, or the offsets fold.
-    extend_m
-        How far the end cores run on beyond the path (m).
-    step_m
-        Vertex spacing of the offset lines (m).
-
-    Returns
-    -------
-    list
-        Per chunk its core polygon, None for ``no_gnss`` chunks.
+    Neighbouring cores share their cut line, so the cores tile the corridor
+    without gaps or overlaps; the first and the last run on ``extend_m``
+    beyond the path's ends.
     """
-
-    def offset(s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        p = path.point_at(s).reshape(-1, 2)
-        d = np.array([path.direction_at(float(v)) for v in s])
-        normal = np.stack([-d[:, 1], d[:, 0]], axis=1)  # left of travel
-        return p + half_width_m * normal, p - half_width_m * normal
-
     out: list[shapely.Polygon | None] = []
     for ch in chunks:
         if ch.kind != "track":
             out.append(None)
             continue
-        a = ch.cut_before_m if ch.cut_before_m is not None else float(path.chainage[0]) - extend_m
-        b = ch.cut_after_m if ch.cut_after_m is not None else float(path.chainage[-1]) + extend_m
-        inner = np.arange(math.floor(a / step_m) * step_m + step_m, b, step_m)
-        s = np.concatenate([[a], inner[inner < b - 1e-6], [b]])
-        left, right = offset(s)
-        ring = np.concatenate([left, right[::-1]])
-        poly = shapely.Polygon(ring)
-        if not poly.is_valid:
-            poly = shapely.make_valid(poly)
-            if not isinstance(poly, shapely.Polygon):
-                poly = max(shapely.get_parts(poly), key=lambda g: g.area)
-        out.append(poly)
+        a = ch.cut_before_m if ch.cut_before_m is not None else -math.inf
+        b = ch.cut_after_m if ch.cut_after_m is not None else math.inf
+        out.append(core_polygon(path, a, b, half_width_m, extend_m, step_m))
     return out

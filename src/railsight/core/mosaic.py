@@ -35,7 +35,6 @@ __all__ = [
     "Grid",
     "SeamCheck",
     "align_grids",
-    "core_polygon",
     "owner_raster",
     "seam_check",
     "select_sources",
@@ -87,68 +86,6 @@ class Grid:
         """``(minx, miny, maxx, maxy)`` of a window."""
         g = self.gsd
         return (self.x0 + col * g, self.y0 - (row + height) * g, self.x0 + (col + width) * g, self.y0 - row * g)
-
-
-def core_polygon(path_xy: NDArray[np.float64], from_m: float, to_m: float, half_width_m: float, extend_m: float = 50.0) -> Any:
-    """The core of a chunk: the path between two chainages, ``half_width_m`` either side, closed by cuts across it.
-
-    The cuts are perpendicular to the path at ``from_m`` and ``to_m`` (chainage
-    = distance along ``path_xy`` from its first point); a cut at or before the
-    path's start (or at or after its end) moves ``extend_m`` beyond it, along
-    the end direction, so the first and last cores cover the corridor's ends.
-
-    Parameters
-    ----------
-    path_xy
-        ``(n, 2)`` path (e, n) in travel order.
-    from_m, to_m
-        Chainages of the two cuts, ``from_m < to_m``.
-    half_width_m
-        Lateral half-width.
-    extend_m
-        How far the first and last cores reach beyond the path's ends.
-
-    Returns
-    -------
-    shapely Polygon.
-    """
-    import shapely
-
-    p = np.asarray(path_xy, dtype=np.float64)
-    seg = np.diff(p, axis=0)
-    keep = np.hypot(seg[:, 0], seg[:, 1]) > 1e-9
-    p = np.concatenate([p[:1], p[1:][keep]])
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
-    total = float(s[-1])
-    lo = from_m if from_m > 0 else -extend_m
-    hi = to_m if to_m < total else total + extend_m
-    if not hi > lo:
-        raise ValueError(f"core from {from_m} m to {to_m} m is empty")
-
-    def at(c: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        # Position and unit tangent at chainage c (straight on beyond the ends).
-        k = int(np.clip(np.searchsorted(s, c, side="right") - 1, 0, len(s) - 2))
-        t = (p[k + 1] - p[k]) / (s[k + 1] - s[k])
-        return p[k] + t * (c - s[k]), t
-
-    inner = s[(s > lo) & (s < hi)]
-    stations = np.concatenate([[lo], inner, [hi]])
-    left, right = [], []
-    for c in stations:
-        xy, t = at(float(c))
-        if lo < c < hi:
-            # Vertex normals: the mean of the two segments' directions keeps the offset curve smooth.
-            k = int(np.searchsorted(s, c))
-            if 0 < k < len(p) - 1:
-                t1 = p[k] - p[k - 1]
-                t2 = p[k + 1] - p[k]
-                t = t1 / np.hypot(*t1) + t2 / np.hypot(*t2)
-                t = t / np.hypot(*t)
-        n = np.array([-t[1], t[0]])
-        left.append(xy + half_width_m * n)
-        right.append(xy - half_width_m * n)
-    ring = np.concatenate([np.array(left), np.array(right)[::-1]])
-    return shapely.make_valid(shapely.Polygon(ring))
 
 
 def align_grids(names: Sequence[str], transforms: Sequence[Any], sizes: Sequence[tuple[int, int]]) -> tuple[Grid, list[tuple[int, int]]]:

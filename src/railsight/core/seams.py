@@ -49,7 +49,7 @@ FloatArray = NDArray[np.float64]
 
 __all__ = [
     "CentreLine", "DefectLine", "GaugeTable", "MergeResult", "PathChainage", "Polyline", "RailLine", "SeamStats",
-    "SeamTrack", "SideOffset", "TrackVectors", "core_polygon", "merge_detections",
+    "SeamTrack", "SideOffset", "TrackVectors", "merge_detections",
 ]
 
 _SWAP = {"left": "right", "right": "left"}
@@ -287,54 +287,6 @@ class PathChainage:
     def lateral(self, xy: NDArray[Any]) -> FloatArray:
         """Signed distance from the path (positive to the left of the direction of travel)."""
         return self.poly.signed_offset(xy)[0]
-
-
-def core_polygon(path_xy: NDArray[Any], from_m: float, to_m: float, half_width_m: float) -> Any:
-    """A chunk's core: the corridor between two chainages of the path, ±``half_width_m``, closed by perpendicular cut lines.
-
-    Chainage is the distance along ``path_xy`` from its first point; below 0
-    or beyond the path's end the path is prolonged straight.  Each cut line
-    is computed by one function of its chainage, so neighbouring cores share
-    their cut edge exactly.  (The chunk planner cuts its cores this way.)
-
-    Parameters
-    ----------
-    path_xy
-        ``(n, 2)`` camera path in travel order.
-    from_m, to_m
-        Chainages of the two cuts (``from_m < to_m``).
-    half_width_m
-        Half the width of the corridor (e.g. 30 m).
-
-    Returns
-    -------
-    shapely.Polygon
-        The core.
-    """
-    from shapely.geometry import Polygon
-
-    xy = np.asarray(path_xy, float)
-    xy = xy[np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-9])]
-    if len(xy) < 2 or not from_m < to_m:
-        raise ParameterError(f"core {from_m:g}-{to_m:g} m: needs a path of two points or more and from_m < to_m")
-    seg = np.diff(xy, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
-    u = seg / np.hypot(*seg.T)[:, None]
-    nseg = np.stack([-u[:, 1], u[:, 0]], axis=1)
-
-    def cut(c: float) -> tuple[FloatArray, FloatArray]:
-        i = int(np.clip(np.searchsorted(s, c, side="right") - 1, 0, len(seg) - 1))
-        p = xy[i] + (c - s[i]) * u[i]
-        return p + half_width_m * nseg[i], p - half_width_m * nseg[i]
-
-    # Vertices within a millimetre of a cut would fold the outline back on itself.
-    inner = np.flatnonzero((s > from_m + 1e-3) & (s < to_m - 1e-3))
-    vn = nseg[np.clip(inner - 1, 0, len(seg) - 1)] + nseg[np.clip(inner, 0, len(seg) - 1)]
-    vn = vn / np.maximum(np.hypot(*vn.T), 1e-12)[:, None]
-    l0, r0 = cut(from_m)
-    l1, r1 = cut(to_m)
-    ring = np.vstack([[l0], xy[inner] + half_width_m * vn, [l1, r1], (xy[inner] - half_width_m * vn)[::-1], [r0]])
-    return Polygon(ring)
 
 
 # --------------------------------------------------------------------------- geometry helpers

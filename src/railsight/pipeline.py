@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import numpy as np
+
 from railsight.config import Settings
 from railsight.errors import ParameterError, ProjectError, RailsightError
 from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
@@ -202,6 +204,7 @@ def _run_stage_locked(stage: Stage, project: Project, settings: Settings, progre
         rec = manifest.get(stage.name)
         return StageReport(stage.name, "skipped", reason="unchanged", warnings=list(rec.warnings) if rec else [])
     inputs = _input_prints(stage, project, settings, manifest)
+    _reset_random_state()
     started = time.time()
     record = StageRecord("running", _settings_hash(stage, settings), inputs, started=started)
     manifest.set(stage.name, record)
@@ -227,6 +230,23 @@ def _run_stage_locked(stage: Stage, project: Project, settings: Settings, progre
     record.summary = dict(result.summary)
     manifest.set(stage.name, record)
     return StageReport(stage.name, "ran", seconds=record.seconds, reason=reason, warnings=list(result.warnings))
+
+
+def _reset_random_state() -> None:
+    """Seed the process-wide generators a stage may draw from (OpenCV's RANSAC above all).
+
+    A stage's results must not depend on what ran before it in the same
+    process: a chunk mapped after another in a serial run must come out as
+    it does alone on a fresh Dask worker, and a resumed run as an
+    uninterrupted one.
+    """
+    import random
+
+    import cv2
+
+    random.seed(0)
+    np.random.seed(0)
+    cv2.setRNGSeed(0)  # per thread: the thread that runs the stage
 
 
 def select_stages(from_stage: str | None = None, until_stage: str | None = None) -> list[Stage]:

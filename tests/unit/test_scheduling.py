@@ -67,3 +67,13 @@ def test_a_failing_task_on_a_local_cluster_does_not_stop_the_others() -> None:
     results = map_tasks(_square_or_fail, [2, 3, 5], scheduler=Scheduler("local", workers=2))
     assert results[0] == 4 and results[2] == 25
     assert isinstance(results[1], TaskFailure) and "ValueError" in results[1].error
+
+
+def test_an_existing_cluster_is_reached_by_its_address() -> None:
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        scheduler = Scheduler.parse(cluster.scheduler_address)
+        assert scheduler.kind == "remote" and scheduler.address.startswith("tcp://")
+        results = map_tasks(_square_or_fail, [4, 3, 6], scheduler=scheduler)
+    assert results[0] == 16 and results[2] == 36 and isinstance(results[1], TaskFailure)

@@ -249,17 +249,28 @@ def run_chunk(task: ChunkTask) -> ChunkOutcome:
     Runs on a worker.  A ``RailsightError`` (a reason in the data or the
     settings) becomes a ``failed`` outcome; anything else raises (a bug).
     """
-    started = time.time()
+    import cv2
+
     root = Path(task.root)
     root.mkdir(parents=True, exist_ok=True)
     project = Project(root.resolve())
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(task.threads)
     try:
-        import cv2
+        return _run_chunk_pinned(task, project)
+    finally:
+        cv2.setNumThreads(cv_threads)  # a serial run goes on in this process
 
-        cv2.setNumThreads(task.threads)
-    except ImportError:  # pragma: no cover - OpenCV is a dependency
-        pass
-    with project.lock(wait=True):
+
+def _run_chunk_pinned(task: ChunkTask, project: Project) -> ChunkOutcome:
+    from threadpoolctl import threadpool_limits
+
+    started = time.time()
+    root = project.root
+    # BLAS (the GCP adjustment's least squares) and OpenMP on the chunk's threads
+    # too: sums split over another number of threads round differently, and a
+    # Dask worker starts with one BLAS thread where this process may have more.
+    with threadpool_limits(limits=task.threads), project.lock(wait=True):
         for rel, data in task.files.items():
             _write_if_changed(root / rel, data)
         chunk = open_project(root)
@@ -462,7 +473,10 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         "chunk_seconds": {o.name: round(o.seconds, 2) for o in outcomes if o.seconds},
         "chunk_stages": {o.name: o.ran for o in outcomes if o.ran},
     }
-    return StageResult(outputs=[project.root / PLAN, project.root / CORES, project.root / SUMMARY], warnings=warnings, summary=summary)
+    # The chunks' products are outputs too: one deleted or changed makes this stage rerun (and only that chunk's stages).
+    products = [project.stage_dir("chunks") / o.name / rel for o in outcomes if o.status == "done" for rel in o.products]
+    outputs = [project.root / PLAN, project.root / CORES, project.root / SUMMARY, *products]
+    return StageResult(outputs=outputs, warnings=warnings, summary=summary)
 
 
 @dataclass(frozen=True)

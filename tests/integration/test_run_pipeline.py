@@ -68,7 +68,7 @@ def test_plain_video_runs_with_the_stages_that_apply(small_campaign: Path, tmp_p
     assert railsight("init", str(project), "--video", str(small_campaign / "video.mp4")).returncode == 0
     result = railsight("run", str(project))
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.count("not applicable") == 5  # calibrate, ingest, reconstruct, ortho, detect
+    assert result.stdout.count("not applicable") == 6  # calibrate, ingest, chunks, reconstruct, ortho, detect
     stages = _stages(project)
     assert set(stages) == {"keyframes", "evaluate", "report"} and all(r["status"] == "done" for r in stages.values())
     assert any("raw" in w for w in stages["keyframes"]["warnings"])

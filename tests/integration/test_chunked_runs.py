@@ -137,6 +137,8 @@ def test_the_corridor_is_mapped_in_chunks_and_merged(reference: Path) -> None:
     assert "no GNSS position" in summary["chunks"][2]["message"]
     manifest = json.loads((reference / "manifest.json").read_text())["stages"]
     assert any("c0002" in w and "no GNSS" in w for w in manifest["chunks"]["warnings"])
+    # 18 m chunks hold 2 of the targets every 6 m as GCPs: the surveyor is told their tie rests on GNSS.
+    assert any("c0000" in w and "GCP(s) along it" in w for w in manifest["chunks"]["warnings"])
     assert "keyframes" not in manifest  # not applicable: key frames were chosen per chunk
     for name in ("c0000", "c0001"):
         kf = (reference / "chunks" / name / "keyframes/keyframes.csv").read_text().splitlines()[1:]

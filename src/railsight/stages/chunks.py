@@ -398,6 +398,36 @@ def _tasks(project: Project, settings: Settings, plan: ChunkPlan) -> list[ChunkT
     return tasks
 
 
+#: Fewest GCPs along a chunk for its GCP similarity (three points fix a 3-D similarity robustly).
+MIN_CHUNK_GCPS = 3
+
+
+def _thin_control(project: Project, settings: Settings, plan: ChunkPlan) -> list[str]:
+    """A warning per chunk with too few GCPs along it: its georeferencing then rests on GNSS."""
+    import shapely
+
+    from railsight.io.survey import read_survey_csv
+
+    if not settings.inputs.gcps:
+        return []
+    pts = read_survey_csv(project.resolve(settings.inputs.gcps))
+    gcp = pts.kind == "gcp"
+    points = shapely.points(pts.e[gcp], pts.n[gcp])
+    # Where the train drove past each GCP, and how far off the path it lies.
+    line = shapely.LineString(plan.path.decimated(0.5).xy)
+    along = shapely.line_locate_point(line, points) + float(plan.path.chainage[0])
+    near = shapely.distance(points, line) <= settings.reconstruct.gcp_max_distance_m
+    out = []
+    for c in plan.mapped:
+        count = int(np.count_nonzero(near & (along >= c.start_m) & (along <= c.end_m)))
+        if count < MIN_CHUNK_GCPS:
+            out.append(
+                f"chunk {c.name} ({c.start_m:.0f}-{c.end_m:.0f} m) has {count} GCP(s) along it: it is tied mainly by GNSS; "
+                "longer chunks (chunks.length_m) or more GCPs tie it better"
+            )
+    return out
+
+
 def _outcome(result: ChunkOutcome | TaskFailure, task: ChunkTask) -> ChunkOutcome:
     if isinstance(result, TaskFailure):
         return ChunkOutcome(task.index, task.name, "failed", f"internal error: {result.error}")
@@ -428,6 +458,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         elif entry.name.endswith(".lock") and entry.stem not in names:
             entry.unlink(missing_ok=True)
     tasks = _tasks(project, settings, plan)
+    warnings: list[str] = _thin_control(project, settings, plan)
     scheduler = current_scheduler()
     log.info("chunks: %d to map (%d not mapped) on %s", len(tasks), len(plan.chunks) - len(tasks), scheduler.describe())
     progress.start(float(len(tasks)), f"{len(tasks)} chunks on {scheduler.describe()}")
@@ -439,7 +470,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
     map_tasks(run_chunk, tasks, threads_per_task=settings.chunks.threads, on_result=done)
     outcomes: list[ChunkOutcome] = []
-    warnings: list[str] = []
     for c, (t0, t1) in zip(plan.chunks, plan.video_time_s, strict=True):
         where = f"frames {c.first_frame}-{c.last_frame} ({t0:.1f}-{t1:.1f} s of video {c.video})"
         if c.kind != "track":

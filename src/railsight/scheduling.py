@@ -213,8 +213,8 @@ def map_tasks(
     from distributed import as_completed
 
     with _client(scheduler, threads_per_task, len(items)) as client:
-        # pure=False: a rerun after a crash must run again, not fetch a cached result.
-        futures = [client.submit(func, item, pure=False, key=f"railsight-task-{i}-{os.getpid()}-{id(items)}") for i, item in enumerate(items)]
+        # pure=False: a rerun after a crash must run again, not fetch a cached result (Dask gives each a fresh key).
+        futures = [client.submit(func, item, pure=False) for item in items]
         index = {f.key: i for i, f in enumerate(futures)}
         for future in as_completed(futures):
             i = index[future.key]

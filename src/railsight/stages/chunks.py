@@ -233,7 +233,6 @@ class ChunkOutcome:
     # Where and how it ran: for the manifest, not for summary.json.
     ran: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
-    pid: int = 0
 
 
 def _write_if_changed(path: Path, data: bytes) -> bool:
@@ -283,7 +282,7 @@ def _run_chunk_pinned(task: ChunkTask, project: Project) -> ChunkOutcome:
             stage = next((s for s in CHUNK_STAGES if (r := manifest.get(s)) is not None and r.status == "failed"), "")
             return ChunkOutcome(
                 task.index, task.name, "failed", f"{stage + ': ' if stage else ''}{exc}", exc.exit_code,
-                seconds=time.time() - started, pid=os.getpid(),
+                seconds=time.time() - started,
             )
         manifest = chunk.manifest()
         products: dict[str, str] = {}
@@ -298,7 +297,7 @@ def _run_chunk_pinned(task: ChunkTask, project: Project) -> ChunkOutcome:
             status, message = "failed", "; ".join(f"{r.name}: {r.reason}" for r in not_applicable)
         return ChunkOutcome(
             task.index, task.name, status, message, None, products,
-            {r.name: r.outcome for r in reports}, time.time() - started, os.getpid(),
+            {r.name: r.outcome for r in reports}, time.time() - started,
         )
 
 
@@ -386,7 +385,7 @@ def _tasks(project: Project, settings: Settings, plan: ChunkPlan) -> list[ChunkT
             continue
         root = project.stage_dir("chunks") / c.name
         cs = chunk_settings(project, settings, root)
-        meta = {"campaign": os.path.relpath(project.root, root), **{k: v for k, v in asdict(c).items()}}
+        meta = {"campaign": os.path.relpath(project.root, root), **asdict(c)}
         files = {
             "railsight.yaml": settings_to_yaml(cs).encode(),
             CHUNK_JSON: (json.dumps(meta, indent=2) + "\n").encode(),

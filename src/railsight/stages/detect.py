@@ -839,10 +839,9 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
 def _applies(project: Project, settings: Settings) -> str | None:
     """No orthophoto (no georeferenced model), nothing to detect in; an ortho already in place is used."""
-    from railsight.stages.chunks import chunk_plan
     from railsight.stages.ortho import STAGE as ORTHO
 
-    if _ortho_path(project).is_file() or chunk_plan(project, settings) is not None:
+    if _ortho_path(project).is_file():
         return None
     reason = ORTHO.applies(project, settings)
     return f"no orthophoto ({reason})" if reason else None

@@ -10,6 +10,7 @@ from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from railsight.core.metrics import sample_polyline
 from railsight.errors import FormatError, RailsightError
 from railsight.io.survey import (
     GcpObservations,
@@ -21,7 +22,6 @@ from railsight.io.survey import (
     write_survey_csv,
 )
 from railsight.sim.survey import (
-    sample_polyline,
     simulate_gcp_survey,
     simulate_rail_survey,
 )

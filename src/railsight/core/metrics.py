@@ -30,19 +30,23 @@ from numpy.typing import ArrayLike, NDArray
 from shapely.geometry import LineString, MultiLineString
 from shapely.geometry.base import BaseGeometry
 
+from railsight.errors import ParameterError
+
 __all__ = [
     "GaugePair",
     "PointStats",
     "RailMatch",
+    "as_line",
     "clip_lines",
-    "coverage",
     "corridor",
+    "coverage",
     "gauge_from_rail_points",
     "match_points_to_rails",
     "nearest_values",
     "order_by_id",
     "point_stats",
     "rms",
+    "sample_polyline",
     "truth_gauge_at",
 ]
 
@@ -141,7 +145,19 @@ def _xy(points: ArrayLike) -> NDArray[np.float64]:
     return a.reshape(0, 2) if a.size == 0 else a.reshape(-1, a.shape[-1])[:, :2]
 
 
-def _as_line(line: ArrayLike | LineString) -> LineString:
+def as_line(line: ArrayLike | LineString) -> LineString:
+    """A 2-D line in plan of a polyline or line (heights dropped: distances here are planimetric).
+
+    Parameters
+    ----------
+    line
+        ``(N, 2|3)`` vertices, or a shapely ``LineString``.
+
+    Returns
+    -------
+    LineString
+        The line through the vertices' ``e, n``.
+    """
     if isinstance(line, LineString):
         return LineString(np.asarray(line.coords)[:, :2])
     return LineString(np.asarray(line, dtype=np.float64)[:, :2])
@@ -177,7 +193,7 @@ def match_points_to_rails(
     """
     pts = _xy(points)
     n = len(pts)
-    lines = [_as_line(r) for r in rails]
+    lines = [as_line(r) for r in rails]
     partners = list(partners) if partners is not None else [None] * len(lines)
     out_rail = np.full(n, -1, dtype=np.int64)
     dist = np.full(n, np.nan)
@@ -247,9 +263,9 @@ def coverage(reference: Sequence[ArrayLike | LineString], other: Sequence[ArrayL
     ``coverage(detected, truth)``; the false detections are the rest of the
     detected length.
     """
-    ref = [_as_line(r) for r in reference]
+    ref = [as_line(r) for r in reference]
     total = float(sum(r.length for r in ref))
-    lines = [_as_line(o) for o in other]
+    lines = [as_line(o) for o in other]
     if not ref or not lines or total == 0:
         return 0.0, total
     zone = shapely.union_all([ln.buffer(buffer_m) for ln in lines])
@@ -261,7 +277,7 @@ def clip_lines(lines: Sequence[ArrayLike | LineString], area: BaseGeometry) -> l
     """The parts of ``lines`` inside ``area`` (each part a LineString)."""
     out: list[LineString] = []
     for ln in lines:
-        part = _as_line(ln).intersection(area)
+        part = as_line(ln).intersection(area)
         if isinstance(part, LineString) and not part.is_empty:
             out.append(part)
         elif isinstance(part, MultiLineString):
@@ -423,4 +439,37 @@ def truth_gauge_at(points: ArrayLike, left_edge: ArrayLike | LineString, right_e
     defect ramps the error is far below a tenth of a millimetre.
     """
     p = shapely.points(_xy(points))
-    return np.asarray(shapely.distance(_as_line(left_edge), p) + shapely.distance(_as_line(right_edge), p), dtype=np.float64)
+    return np.asarray(shapely.distance(as_line(left_edge), p) + shapely.distance(as_line(right_edge), p), dtype=np.float64)
+
+
+def sample_polyline(points: ArrayLike, step_m: float, offset_m: float = 0.0) -> NDArray[np.float64]:
+    """Points every ``step_m`` of horizontal length along a 3-D polyline.
+
+    Parameters
+    ----------
+    points
+        ``(N, 3)`` vertices ``e, n, h``.
+    step_m
+        Spacing along the horizontal (chainage) length.
+    offset_m
+        Chainage of the first sample.
+
+    Returns
+    -------
+    ndarray
+        ``(M, 3)`` samples with ``h`` interpolated linearly.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+        raise ParameterError("a rail polyline must be an (N, 3) array with N >= 2")
+    if not step_m > 0:
+        raise ParameterError(f"survey step {step_m} m must be positive")
+    seg = np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1]))
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    # Drop repeated vertices so the chainage is strictly increasing for interpolation.
+    keep = np.concatenate([[True], seg > 0])
+    s, pts = s[keep], pts[keep]
+    if s[-1] <= 0:
+        raise ParameterError("a rail polyline has zero length")
+    q = np.arange(offset_m, s[-1] + 1e-9, step_m)
+    return np.column_stack([np.interp(q, s, pts[:, k]) for k in range(3)])

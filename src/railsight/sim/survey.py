@@ -8,45 +8,13 @@ No file I/O here; the campaign writer calls :func:`railsight.io.survey.write_sur
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from railsight.core.metrics import sample_polyline
 from railsight.errors import ParameterError
 from railsight.io.survey import SurveyPoints
 
-__all__ = ["sample_polyline", "simulate_gcp_survey", "simulate_rail_survey"]
-
-
-def sample_polyline(points: ArrayLike, step_m: float, offset_m: float = 0.0) -> NDArray[np.float64]:
-    """Points every ``step_m`` of horizontal length along a 3-D polyline.
-
-    Parameters
-    ----------
-    points
-        ``(N, 3)`` vertices ``e, n, h``.
-    step_m
-        Spacing along the horizontal (chainage) length.
-    offset_m
-        Chainage of the first sample.
-
-    Returns
-    -------
-    ndarray
-        ``(M, 3)`` samples with ``h`` interpolated linearly.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
-        raise ParameterError("a rail polyline must be an (N, 3) array with N >= 2")
-    if not step_m > 0:
-        raise ParameterError(f"survey step {step_m} m must be positive")
-    seg = np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1]))
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    # Drop repeated vertices so the chainage is strictly increasing for interpolation.
-    keep = np.concatenate([[True], seg > 0])
-    s, pts = s[keep], pts[keep]
-    if s[-1] <= 0:
-        raise ParameterError("a rail polyline has zero length")
-    q = np.arange(offset_m, s[-1] + 1e-9, step_m)
-    return np.column_stack([np.interp(q, s, pts[:, k]) for k in range(3)])
+__all__ = ["simulate_gcp_survey", "simulate_rail_survey"]
 
 
 def simulate_rail_survey(

@@ -53,21 +53,21 @@ from railsight.io.atomic import atomic_dir
 from railsight.io.geojson import read_lines_geojson
 from railsight.io.gpkg import Layer
 from railsight.io.layers import read_layer
+from railsight.io.products.frames import FRAMES_CSV, read_frames
+from railsight.io.products.keyframes import KEYFRAMES_CSV, read_keyframes
 from railsight.io.survey import SurveyPoints, read_survey_csv
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGE", "HEADLINE_KEYS", "truth_dir", "run"]
+__all__ = ["HEADLINE_KEYS", "STAGE", "run", "truth_dir"]
 
 #: The keys DESIGN.md promises in metrics.json (null when not computable).
 HEADLINE_KEYS = ("checkpoint_rmse_m", "rail_rmse_m", "gauge_rmse_mm", "completeness")
 
 CHECKPOINTS = "reconstruction/checkpoints.csv"
 RAILS = "detect/rails.gpkg"
-FRAMES = "ingest/frames.csv"
-KEYFRAMES = "keyframes/keyframes.csv"
 
 
 def _r(x: float | None, nd: int = 5) -> float | None:
@@ -111,21 +111,14 @@ def _read_checkpoints(path: Path) -> tuple[list[str], NDArray[np.float64]]:
 
 def _read_path(project: Project) -> NDArray[np.float64] | None:
     """The camera path (e, n) from frames.csv, else keyframes.csv."""
-    for rel in (FRAMES, KEYFRAMES):
-        p = project.root / rel
-        if not p.is_file():
+    for rel, read in ((FRAMES_CSV, read_frames), (KEYFRAMES_CSV, read_keyframes)):
+        path = project.root / rel
+        if not path.is_file():
             continue
-        pts = []
-        with p.open(newline="", encoding="utf-8") as fh:
-            for row in csv.DictReader(fh):
-                try:
-                    e, n = float(row.get("e") or "nan"), float(row.get("n") or "nan")
-                except ValueError:
-                    continue
-                if math.isfinite(e) and math.isfinite(n):
-                    pts.append((e, n))
-        if len(pts) >= 2:
-            return np.asarray(pts)
+        table = read(path)
+        ok = np.isfinite(table.e) & np.isfinite(table.n)
+        if ok.sum() >= 2:
+            return np.column_stack([table.e[ok], table.n[ok]])
     return None
 
 
@@ -166,8 +159,8 @@ def _read_detected(path: Path, crs: str) -> _Detected:
     rails = read_layer(path, "rails", crs) if "rails" in names else Layer("rails", [], {})
     lines = [np.asarray(g.coords, dtype=np.float64) for g in rails.geometries]
     n = len(lines)
-    track = [int(v) for v in rails.attributes.get("track_id", np.zeros(n, int))]
-    side = [str(v) for v in rails.attributes.get("side", np.full(n, ""))]
+    track = [int(v) for v in np.asarray(rails.attributes.get("track_id", np.zeros(n, int))).tolist()]
+    side = [str(v) for v in np.asarray(rails.attributes.get("side", np.full(n, ""))).tolist()]
     if "gauge" in names:
         g = read_layer(path, "gauge", crs)
         xy = np.array([[p.x, p.y] for p in g.geometries], dtype=np.float64).reshape(-1, 2)
@@ -252,11 +245,9 @@ def _survey_rails(
 def _truth_rails(
     truth: Path, det: _Detected, corridor: Any, cfg: EvaluateSettings, path: NDArray[np.float64] | None, plots: _Plots
 ) -> dict[str, Any]:
-    from railsight.sim.survey import sample_polyline
-
     lines = _truth_lines(truth / ("rails.geojson" if cfg.rail_line == "head_centre" else "edges.geojson"))
-    clipped = mt.clip_lines(list(lines.values()), corridor) if corridor is not None else [mt._as_line(c) for c in lines.values()]
-    samples = [sample_polyline(np.column_stack([np.asarray(c.coords)[:, :2], np.zeros(len(c.coords))]), cfg.truth_step_m) for c in clipped if c.length > cfg.truth_step_m]
+    clipped = mt.clip_lines(list(lines.values()), corridor) if corridor is not None else [mt.as_line(c) for c in lines.values()]
+    samples = [mt.sample_polyline(np.column_stack([np.asarray(c.coords)[:, :2], np.zeros(len(c.coords))]), cfg.truth_step_m) for c in clipped if c.length > cfg.truth_step_m]
     xy = np.concatenate(samples)[:, :2] if samples else np.zeros((0, 2))
     match = mt.match_points_to_rails(xy, det.rails, det.partners(), cfg.match_distance_m, 0.0)
     out = _rail_stats(match, len(xy))
@@ -292,6 +283,69 @@ def _truth_rails(
     return out
 
 
+def _checkpoint_blocks(
+    project: Project, truth: Path | None, gcps: SurveyPoints | None, plots: _Plots, not_computed: dict[str, str]
+) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """The check points' statistics against the survey and (model minus truth) against the truth."""
+    survey_cp: dict[str, Any] | None = None
+    truth_cp: dict[str, Any] | None = None
+    cp_file = project.root / CHECKPOINTS
+    if not cp_file.is_file():
+        not_computed["checkpoints"] = f"{CHECKPOINTS} absent (reconstruct not run)"
+        return survey_cp, truth_cp
+    ids, d = _read_checkpoints(cp_file)
+    stats = mt.point_stats(d)
+    survey_cp = stats.as_dict() if stats else None
+    if stats is None:
+        not_computed["checkpoints"] = f"{CHECKPOINTS} lists no check point (none seen twice)"
+    plots.checkpoints["survey"] = (ids, d)
+    if truth is not None and (truth / "gcps.csv").is_file() and gcps is not None and ids:
+        # model - truth = (model - survey) + (survey - truth)
+        tru = read_survey_csv(truth / "gcps.csv")
+        t_index = {pid: i for i, pid in enumerate(tru.id.tolist())}
+        s_index = {pid: i for i, pid in enumerate(gcps.id.tolist())}
+        keep = [k for k, pid in enumerate(ids) if pid in t_index and pid in s_index]
+        dt = np.array([d[k] + gcps.xyz()[s_index[ids[k]]] - tru.xyz()[t_index[ids[k]]] for k in keep]).reshape(-1, 3)
+        tstats = mt.point_stats(dt)
+        truth_cp = tstats.as_dict() if tstats else None
+        plots.checkpoints["truth"] = ([ids[k] for k in keep], dt)
+    return survey_cp, truth_cp
+
+
+def _read_rails(project: Project, crs: str, not_computed: dict[str, str]) -> _Detected | None:
+    """Detect's rails and gauge points, or None when detect has not run."""
+    rails_file = project.root / RAILS
+    det = _read_detected(rails_file, crs) if rails_file.is_file() else None
+    if det is None:
+        not_computed["rails"] = f"{RAILS} absent (detect not run)"
+    elif not det.rails:
+        not_computed["rails"] = f"{RAILS} holds no rail"
+    return det
+
+
+def _headline(
+    truth_cp: dict[str, Any] | None, survey_cp: dict[str, Any] | None,
+    truth_block: dict[str, Any] | None, survey_block: dict[str, Any] | None,
+) -> dict[str, tuple[Any, str | None]]:
+    """Each headline figure and where it comes from: the exact truth where there is one, else the survey."""
+
+    def pick(truth_value: Any, survey_value: Any) -> tuple[Any, str | None]:
+        if truth_value is not None:
+            return truth_value, "truth"
+        return survey_value, ("survey" if survey_value is not None else None)
+
+    tr = (truth_block or {}).get("rails") or {}
+    sb = survey_block or {}
+    return {
+        "checkpoint_rmse_m": pick((truth_cp or {}).get("rmse_3d_m"), (survey_cp or {}).get("rmse_3d_m")),
+        "rail_rmse_m": pick(tr.get("rmse_m"), (sb.get("rails") or {}).get("rmse_m")),
+        "gauge_rmse_mm": pick((tr.get("gauge") or {}).get("rmse_mm"), (sb.get("gauge") or {}).get("rmse_mm")),
+        "completeness": pick(tr.get("completeness"), sb.get("completeness")),
+        "correctness": pick(tr.get("correctness"), None),
+        "false_detection_m": pick(tr.get("false_detection_m"), None),
+    }
+
+
 def evaluate_project(project: Project, settings: Settings) -> tuple[dict[str, Any], _Plots]:
     """Compute ``metrics.json``'s content from whatever the project holds (no writing).
 
@@ -301,7 +355,6 @@ def evaluate_project(project: Project, settings: Settings) -> tuple[dict[str, An
         A file that exists is unreadable or malformed.
     """
     cfg = settings.evaluate
-    crs = settings.project.crs
     plots = _Plots()
     not_computed: dict[str, str] = {}
     truth = truth_dir(project, settings)
@@ -314,41 +367,13 @@ def evaluate_project(project: Project, settings: Settings) -> tuple[dict[str, An
         not_computed["survey"] = "no survey (inputs.survey is null)"
     gcps = read_survey_csv(project.resolve(settings.inputs.gcps)) if settings.inputs.gcps else None
 
-    # Check points.
-    survey_cp: dict[str, Any] | None = None
-    truth_cp: dict[str, Any] | None = None
-    cp_file = project.root / CHECKPOINTS
-    if cp_file.is_file():
-        ids, d = _read_checkpoints(cp_file)
-        stats = mt.point_stats(d)
-        survey_cp = stats.as_dict() if stats else None
-        if stats is None:
-            not_computed["checkpoints"] = f"{CHECKPOINTS} lists no check point (none seen twice)"
-        plots.checkpoints["survey"] = (ids, d)
-        if truth is not None and (truth / "gcps.csv").is_file() and gcps is not None and ids:
-            # model - truth = (model - survey) + (survey - truth)
-            tru = read_survey_csv(truth / "gcps.csv")
-            t_index = {pid: i for i, pid in enumerate(tru.id.tolist())}
-            s_index = {pid: i for i, pid in enumerate(gcps.id.tolist())}
-            keep = [k for k, pid in enumerate(ids) if pid in t_index and pid in s_index]
-            dt = np.array([d[k] + gcps.xyz()[s_index[ids[k]]] - tru.xyz()[t_index[ids[k]]] for k in keep]).reshape(-1, 3)
-            tstats = mt.point_stats(dt)
-            truth_cp = tstats.as_dict() if tstats else None
-            plots.checkpoints["truth"] = ([ids[k] for k in keep], dt)
-    else:
-        not_computed["checkpoints"] = f"{CHECKPOINTS} absent (reconstruct not run)"
-
-    # Rails and gauge.
-    rails_file = project.root / RAILS
-    det = _read_detected(rails_file, crs) if rails_file.is_file() else None
-    if det is None:
-        not_computed["rails"] = f"{RAILS} absent (detect not run)"
-    elif not det.rails:
-        not_computed["rails"] = f"{RAILS} holds no rail"
+    survey_cp, truth_cp = _checkpoint_blocks(project, truth, gcps, plots, not_computed)
+    det = _read_rails(project, settings.project.crs, not_computed)
     path = _read_path(project)
     tpath = _read_truth_path(truth) if truth is not None else None
     # One distance axis for every plot: the project's camera path, else the true one.
     plot_path = path if path is not None else tpath
+
     survey_rails = survey_gauge = None
     survey_completeness = None
     if det is not None and survey is not None and len(survey.of_kind("rail_left", "rail_right")):
@@ -370,22 +395,7 @@ def evaluate_project(project: Project, settings: Settings) -> tuple[dict[str, An
         "completeness": survey_completeness,
     } if survey is not None or survey_cp is not None else None
 
-    # Headline: against the exact truth where there is one, else the survey.
-    def pick(truth_value: Any, survey_value: Any) -> tuple[Any, str | None]:
-        if truth_value is not None:
-            return truth_value, "truth"
-        return survey_value, ("survey" if survey_value is not None else None)
-
-    tr = (truth_block or {}).get("rails") or {}
-    sb = survey_block or {}
-    headline = {
-        "checkpoint_rmse_m": pick((truth_cp or {}).get("rmse_3d_m"), (survey_cp or {}).get("rmse_3d_m")),
-        "rail_rmse_m": pick(tr.get("rmse_m"), (sb.get("rails") or {}).get("rmse_m")),
-        "gauge_rmse_mm": pick((tr.get("gauge") or {}).get("rmse_mm"), (sb.get("gauge") or {}).get("rmse_mm")),
-        "completeness": pick(tr.get("completeness"), sb.get("completeness")),
-        "correctness": pick(tr.get("correctness"), None),
-        "false_detection_m": pick(tr.get("false_detection_m"), None),
-    }
+    headline = _headline(truth_cp, survey_cp, truth_block, survey_block)
     metrics: dict[str, Any] = {k: v for k, (v, _) in headline.items()}
     metrics["reference"] = {k: src for k, (_, src) in headline.items()}
     metrics["survey"] = survey_block
@@ -428,7 +438,7 @@ def _write_plots(tmp: Path, plots: _Plots, cfg: EvaluateSettings) -> list[str]:
             continue
         fig, ax = plt.subplots(figsize=(10, 3.6))
         for ref, (s, err) in data.items():
-            style = {"ms": 5, "color": "tab:blue"} if ref == "survey" else {"ms": 1.5, "color": "tab:orange"}
+            style: dict[str, Any] = {"ms": 5, "color": "tab:blue"} if ref == "survey" else {"ms": 1.5, "color": "tab:orange"}
             ax.plot(s, err * scale, ".", ls="none", label=f"vs {ref} (RMSE {mt.rms(err * scale) or 0:.1f} {unit})", **style)
         ax.axhline(0, color="k", lw=0.6)
         ax.set_xlabel("distance along the camera path (m)")
@@ -464,7 +474,7 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
     # The earlier stages' outputs are listed here rather than through
     # ``after``: evaluate runs on whatever exists (nulls for the rest), and a
     # stage with ``after`` is refused while those have not run.
-    paths = [project.root / rel for rel in (CHECKPOINTS, RAILS, FRAMES, KEYFRAMES)]
+    paths = [project.root / rel for rel in (CHECKPOINTS, RAILS, FRAMES_CSV, KEYFRAMES_CSV)]
     for p in (settings.inputs.survey, settings.inputs.gcps):
         if p:
             paths.append(project.resolve(p))

@@ -460,14 +460,20 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     progress.start(2, "metrics")
     metrics, plots = evaluate_project(project, settings)
     progress.advance()
-    out_dir = project.stage_dir("evaluate")
-    with atomic_dir(out_dir) as tmp:
-        metrics["plots"] = _write_plots(tmp, plots, settings.evaluate)
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    out_dir = _write_outputs(project.stage_dir("evaluate"), metrics, plots, settings.evaluate)
     progress.advance()
+    # No survey is a choice, not a shortfall: no warning for it.
     warnings = [f"not computed: {why}" for key, why in metrics["not_computed"].items() if key != "survey"]
     summary = {k: metrics[k] for k in (*HEADLINE_KEYS, "correctness", "false_detection_m")}
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+
+
+def _write_outputs(out_dir: Path, metrics: dict[str, Any], plots: _Plots, cfg: EvaluateSettings) -> Path:
+    """Write the plots and ``metrics.json`` (which lists the plots) into ``out_dir`` at once."""
+    with atomic_dir(out_dir) as tmp:
+        metrics["plots"] = _write_plots(tmp, plots, cfg)
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return out_dir
 
 
 def _inputs(project: Project, settings: Settings) -> list[Path]:

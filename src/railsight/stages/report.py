@@ -4,7 +4,9 @@ Reads whatever the project holds (``manifest.json`` for the stage timings and
 warnings, ``railsight.yaml``, ``ingest/frames.csv``, ``keyframes/keyframes.csv``,
 ``reconstruction/summary.json``, ``ortho/ortho.tif``, ``detect/rails.gpkg``,
 ``evaluate/metrics.json`` and its plots, the GCP file); a section whose
-stage has not run says "not run".  Writes ``report/index.html``: the CSS is
+stage has not run says "not run", and why when that stage does not apply to
+the project (``Stage.applies``).  The stage table follows the pipeline's
+order.  Writes ``report/index.html``: the CSS is
 inline and every image a ``data:`` URI, so the page opens with no network
 and can be mailed as one file.  A small inline script marks ``<body
 data-images="ok">`` once every image has decoded (for headless checks).
@@ -30,19 +32,19 @@ from numpy.typing import NDArray
 
 from railsight import __version__
 from railsight.config import Settings, settings_to_yaml
-from railsight.errors import InputError
+from railsight.errors import InputError, RailsightError
 from railsight.io.atomic import atomic_dir
-from railsight.pipeline import Progress, Stage, StageResult
+from railsight.io.products.frames import FRAMES_CSV, read_frames
+from railsight.io.products.keyframes import KEYFRAMES_CSV, read_keyframes
+from railsight.pipeline import Progress, Stage, StageResult, registered_stages
 from railsight.project import Project
 
 __all__ = ["STAGE", "REPORT_FILE", "build_report", "run"]
 
 REPORT_FILE = "index.html"
-#: Stage order of the report's tables (stages not in the manifest are left out).
-STAGE_ORDER = ("calibrate", "ingest", "keyframes", "reconstruct", "ortho", "detect", "evaluate", "report")
 READS = (
-    "ingest/frames.csv",
-    "keyframes/keyframes.csv",
+    FRAMES_CSV,
+    KEYFRAMES_CSV,
     "reconstruction/summary.json",
     "ortho/ortho.tif",
     "detect/rails.gpkg",
@@ -101,16 +103,6 @@ def _read_json(path: Path) -> Any:
         raise InputError(f"{path}: cannot read ({exc.__class__.__name__})", hint="rerun the stage that wrote it") from None
 
 
-def _floats(rows: list[dict[str, str]], *cols: str) -> NDArray[np.float64]:
-    def f(v: str | None) -> float:
-        try:
-            return float(v) if v not in (None, "") else math.nan
-        except ValueError:
-            return math.nan
-
-    return np.array([[f(r.get(c)) for c in cols] for r in rows], dtype=np.float64).reshape(-1, len(cols))
-
-
 # --------------------------------------------------------------------------- sections
 
 
@@ -141,7 +133,9 @@ def _stages_section(project: Project, settings: Settings, width: int) -> tuple[_
 
     sec = _Section("stages", "Stages: timings and warnings")
     manifest = project.manifest()
-    names = [n for n in STAGE_ORDER if n in manifest.stages] + sorted(set(manifest.stages) - set(STAGE_ORDER))
+    # Pipeline order (stages not in the manifest left out), then any other record the manifest holds.
+    order = [stage.name for stage in registered_stages()]
+    names = [n for n in order if n in manifest.stages] + sorted(set(manifest.stages) - set(order))
     names = [n for n in names if n != "report"]
     if not names:
         sec.not_run = "no stage has run yet"
@@ -175,10 +169,10 @@ def _stages_section(project: Project, settings: Settings, width: int) -> tuple[_
 
 def _video_duration(project: Project) -> float | None:
     """Seconds of video the pipeline processed (ingest's frame times, else the key frames')."""
-    for rel in ("ingest/frames.csv", "keyframes/keyframes.csv"):
+    for rel, read in ((FRAMES_CSV, read_frames), (KEYFRAMES_CSV, read_keyframes)):
         p = project.root / rel
         if p.is_file():
-            t = _floats(_read_csv(p), "video_time_s")[:, 0]
+            t = read(p).video_time_s
             t = t[np.isfinite(t)]
             if len(t) > 1:
                 return float(t.max() - t.min())
@@ -190,18 +184,21 @@ def _trajectory_section(project: Project, settings: Settings, width: int) -> _Se
     from railsight.report.plots import trajectory_plot
 
     sec = _Section("trajectory", "Trajectory")
-    frames = project.root / "ingest/frames.csv"
+    frames = project.root / FRAMES_CSV
     if not frames.is_file():
         sec.not_run = "ingest (no frames.csv)"
         return sec
-    rows = _read_csv(frames)
-    enh = _floats(rows, "e", "n", "speed_mps")
+    table = read_frames(frames)
+    enh = np.column_stack([table.e, table.n, table.speed_mps])
     ok = np.isfinite(enh[:, 0]) & np.isfinite(enh[:, 1])
     if ok.sum() < 2:
         sec.not_run = "ingest ran without GNSS: frames.csv has no positions"
         return sec
-    kf_file = project.root / "keyframes/keyframes.csv"
-    kf = _floats(_read_csv(kf_file), "e", "n") if kf_file.is_file() else None
+    kf_file = project.root / KEYFRAMES_CSV
+    kf = None
+    if kf_file.is_file():
+        keys = read_keyframes(kf_file)
+        kf = np.column_stack([keys.e, keys.n])
     control: dict[str, NDArray[np.float64]] = {}
     if settings.inputs.gcps and project.resolve(settings.inputs.gcps).is_file():
         g = read_survey_csv(project.resolve(settings.inputs.gcps))
@@ -210,12 +207,11 @@ def _trajectory_section(project: Project, settings: Settings, width: int) -> _Se
             control[kind] = np.column_stack([sel.e, sel.n])
     path = enh[ok]
     step = np.hypot(*np.diff(path[:, :2], axis=0).T)
-    gnss_ok = [r.get("gnss_ok", "") for r in rows]
     sec.blocks.append({"kind": "kpis", "items": [
-        ("frames", str(len(rows))),
+        ("frames", str(len(table))),
         ("length", f"{step.sum():.1f} m"),
         ("median speed", f"{np.nanmedian(path[:, 2]) * 3.6:.1f} km/h" if np.isfinite(path[:, 2]).any() else "–"),
-        ("frames without GNSS", str(sum(1 for v in gnss_ok if v.lower() in ("false", "0")))),
+        ("frames without GNSS", str(int((~table.gnss_ok).sum()))),
     ]})
     sec.image(trajectory_plot(path[:, :2], path[:, 2], kf, control, width), "camera path in plan")
     return sec
@@ -225,12 +221,12 @@ def _keyframes_section(project: Project, width: int) -> _Section:
     from railsight.report.plots import keyframe_spacing_plot
 
     sec = _Section("keyframes", "Key-frame spacing")
-    p = project.root / "keyframes/keyframes.csv"
+    p = project.root / KEYFRAMES_CSV
     if not p.is_file():
         sec.not_run = "keyframes"
         return sec
-    rows = _read_csv(p)
-    v = _floats(rows, "frame", "e", "n", "overlap")
+    keys = read_keyframes(p)
+    v = np.column_stack([keys.frame.astype(np.float64), keys.e, keys.n, keys.overlap])
     if len(v) < 2:
         sec.text(f"{len(v)} key frame(s).")
         return sec
@@ -240,7 +236,7 @@ def _keyframes_section(project: Project, width: int) -> _Section:
         spacing, unit = np.diff(v[:, 0]), "frames"
     info = _read_json(project.root / "keyframes/keyframes.json") if (project.root / "keyframes/keyframes.json").is_file() else {}
     sec.blocks.append({"kind": "kpis", "items": [
-        ("key frames", str(len(rows))),
+        ("key frames", str(len(keys))),
         ("of frames", str(info.get("frames", "–"))),
         ("target overlap", _fmt(info.get("target_overlap"))),
         ("median overlap", _fmt(info.get("overlap_median"))),
@@ -504,6 +500,35 @@ def _accuracy_section(project: Project) -> _Section:
 
 # --------------------------------------------------------------------------- page
 
+#: The stage whose output each section shows (a section without it says whether that stage applies).
+SECTION_STAGES = {
+    "trajectory": "ingest",
+    "keyframes": "keyframes",
+    "reconstruction": "reconstruct",
+    "ortho": "ortho",
+    "gauge": "detect",
+    "defects": "detect",
+    "accuracy": "evaluate",
+}
+
+
+def _say_what_does_not_apply(sections: list[_Section], project: Project, settings: Settings) -> None:
+    """Make each "not run" section whose stage does not apply to this project say so, and why."""
+    stages = {stage.name: stage for stage in registered_stages()}
+    reasons: dict[str, str | None] = {}
+    for sec in sections:
+        name = SECTION_STAGES.get(sec.id)
+        if sec.not_run is None or name not in stages:
+            continue
+        if name not in reasons:
+            try:
+                reasons[name] = stages[name].applies(project, settings)
+            except RailsightError:
+                reasons[name] = None  # the stage would report what is wrong itself when run
+        if reasons[name]:
+            sec.not_run = f"{name} does not apply ({reasons[name]})"
+
+
 
 def build_report(project: Project, settings: Settings, progress: Progress | None = None) -> tuple[str, list[str]]:
     """The report page's HTML and the names of the sections marked "not run"."""
@@ -531,6 +556,7 @@ def build_report(project: Project, settings: Settings, progress: Progress | None
     sections.append(_defects_section(det))
     progress.advance()
     sections.append(_accuracy_section(project))
+    _say_what_does_not_apply(sections, project, settings)
     progress.advance()
     env = jinja2.Environment(
         loader=jinja2.PackageLoader("railsight.report", "templates"),

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from railsight.io.products.keyframes import KEYFRAMES_CSV, read_keyframes
 from railsight.sim.presets import PRESETS, CampaignSpec, draw_campaign
 
 __all__ = [
@@ -253,8 +254,7 @@ def ortho_band_errors(project: Path, campaign: Path) -> dict[str, float] | None:
     if not rails or "left" not in rails:
         return None
     origin = np.asarray(json.loads((project / "reconstruction" / "georef.json").read_text())["origin"], dtype=np.float64)
-    with (project / "keyframes" / "keyframes.csv").open(newline="") as fh:
-        order = {row["image"]: i for i, row in enumerate(csv.DictReader(fh))}
+    order = {name: i for i, name in enumerate(read_keyframes(project / KEYFRAMES_CSV).image.tolist())}
     centres: dict[str, np.ndarray] = {}
     for model in sorted((project / "reconstruction" / "sparse").iterdir()):
         if (model / "images.bin").is_file():

@@ -26,7 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import read_keyframes_csv, write_ply
+from railsight.io.colmap_model import write_ply
+from railsight.io.products.keyframes import read_keyframes
 from railsight.project import Project, StageRecord, fingerprint_paths
 from railsight.sim.campaign import world_spec_for
 from railsight.sim.presets import CampaignSpec
@@ -99,13 +100,13 @@ def write_truth_reconstruction(
     import pycolmap
 
     kf_dir = project.stage_dir("keyframes")
-    rows = read_keyframes_csv(kf_dir / "keyframes.csv")
+    keys = read_keyframes(kf_dir / "keyframes.csv")
     cam = json.loads((kf_dir / "keyframes.json").read_text(encoding="utf-8"))["camera"]
     with (campaign / "truth" / "poses.csv").open(newline="", encoding="utf-8") as fh:
         poses = {int(r["frame"]): r for r in csv.DictReader(fh)}
     info = json.loads((campaign / "truth" / "world.json").read_text(encoding="utf-8"))
     world = World(world_spec_for(CampaignSpec(**info["spec"])))
-    frames = [int(r["frame"]) for r in rows]
+    frames = keys.frame.tolist()
     centres = np.array([[float(poses[f][k]) for k in "enh"] for f in frames])
     origin = np.round(np.median(centres, axis=0))
     chain = np.array([float(poses[f]["chainage_m"]) for f in frames])
@@ -116,12 +117,12 @@ def write_truth_reconstruction(
         params=[cam["fx"], cam["fy"], cam["cx"] + COLMAP_PIXEL_OFFSET, cam["cy"] + COLMAP_PIXEL_OFFSET],
     )
     rec.add_camera_with_trivial_rig(camera)
-    for i, (row, f) in enumerate(zip(rows, frames, strict=True), start=1):
+    for i, (name, f) in enumerate(zip(keys.image.tolist(), frames, strict=True), start=1):
         p = poses[f]
         r = _quat_to_r(np.array([float(p[k]) for k in ("qw", "qx", "qy", "qz")]))
         c = np.array([float(p[k]) for k in "enh"]) - origin
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ c)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=row["image"], camera_id=1, image_id=i), pose)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=i), pose)
 
     rng = np.random.default_rng(seed)
     s_lo, s_hi = float(chain.min()), float(chain.max()) + ahead_m
@@ -146,7 +147,7 @@ def write_truth_reconstruction(
         }
         (tmp / "georef.json").write_text(json.dumps(georef, indent=2) + "\n", encoding="utf-8")
         summary = {
-            "registered": len(rows), "total": len(rows), "reprojection_px": 0.0, "gcp_rmse_m": 0.0,
+            "registered": len(keys), "total": len(keys), "reprojection_px": 0.0, "gcp_rmse_m": 0.0,
             "checkpoint_rmse_m": 0.0, "seconds": 0.0, "points": n, "georeferenced_by": "truth",
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

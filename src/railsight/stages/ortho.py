@@ -99,7 +99,7 @@ from railsight.core.surface import (
 from railsight.core.true_ortho import RailOccluder, View, footprints, mask_feather, render_tile
 from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import read_keyframes_csv
+from railsight.io.products.keyframes import read_keyframes
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -171,8 +171,7 @@ def _read_model(project: Project) -> _Model:
         crs = str(georef["crs"])
     except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
         raise InputError(f"{rdir / 'georef.json'}: unreadable ({exc.__class__.__name__})", hint="rerun 'railsight reconstruct --force'") from None
-    rows = read_keyframes_csv(project.stage_dir("keyframes") / "keyframes.csv")
-    order = {r["image"]: i for i, r in enumerate(rows)}
+    order = {name: i for i, name in enumerate(read_keyframes(project.stage_dir("keyframes") / "keyframes.csv").image.tolist())}
     views: dict[str, View] = {}
     points = []
     models = sorted(p for p in (rdir / "sparse").iterdir() if p.is_dir() and (p / "images.bin").is_file())

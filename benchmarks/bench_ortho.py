@@ -34,7 +34,7 @@ def _child(project_dir: str, gsd: float) -> None:
     from railsight.stages import ortho
 
     project = open_project(project_dir)
-    settings = ortho.with_gsd(project.settings(), gsd)
+    settings = project.settings().with_overrides({"ortho.gsd_m": gsd})
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     t = time.perf_counter()
     result = ortho.run(project, settings, NullProgress())

@@ -9,15 +9,31 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from railsight import __version__
+from railsight.cli_options import (
+    ForceOption,
+    ProjectArg,
+    RichStageProgress,
+    SchedulerOption,
+    WorkersOption,
+    console,
+    force_option,
+    out,
+    overwrite_option,
+    print_error,
+    print_reports,
+    progress_bar,
+    run_stage_command,
+)
 from railsight.errors import ParameterError, RailsightError
+
+if TYPE_CHECKING:
+    from railsight.project import Project
 
 app = typer.Typer(
     name="railsight",
@@ -28,41 +44,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
 )
-console = Console(stderr=True)
-out = Console()
-
-
-class RichStageProgress:
-    """Shows a stage's progress as a rich progress bar."""
-
-    def __init__(self, progress: Progress, label: str) -> None:
-        self._progress = progress
-        self._label = label
-        self._task: TaskID | None = None
-
-    def start(self, total: float | None, description: str) -> None:
-        """Begin a task of ``total`` units."""
-        text = f"{self._label}: {description}"
-        if self._task is None:
-            self._task = self._progress.add_task(text, total=total)
-        else:
-            self._progress.reset(self._task, total=total, description=text)
-
-    def advance(self, amount: float = 1.0) -> None:
-        """Report progress."""
-        if self._task is not None:
-            self._progress.advance(self._task, amount)
-
-
-def _progress_bar() -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
-    )
 
 
 def _print_version(value: bool) -> None:
@@ -100,7 +81,7 @@ def simulate(
     gauge_defect: Annotated[Optional[bool], typer.Option("--gauge-defect/--no-gauge-defect", help="Add a +20 mm gauge widening over 8 m.")] = None,
     gcp_spacing_m: Annotated[Optional[float], typer.Option("--gcp-spacing-m", help="Distance between ground control targets along the line.")] = None,
     randomize: Annotated[Optional[int], typer.Option("--randomize", help="Draw the set-up (lens, mounting, lever arm, speed profile, GNSS, clock, targets) from this seed, on the preset's corridor; truth/campaign.json says what was drawn.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUT_DIR if it exists.")] = False,
+    overwrite: Annotated[bool, overwrite_option("Replace OUT_DIR if it exists.")] = False,
 ) -> None:
     """Write a synthetic field campaign (video, GNSS, chessboards, GCPs, survey) with its exact truth."""
     from railsight.sim.presets import campaign_spec, draw_campaign
@@ -122,7 +103,7 @@ def simulate(
         spec = draw_campaign(randomize, base=spec)
     from railsight.sim.campaign import simulate_campaign
 
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         summary = simulate_campaign(out_dir, spec, RichStageProgress(bar, "simulate"), overwrite=overwrite)
     out.print(f"campaign written to [bold]{out_dir}[/bold]: {summary}")
 
@@ -137,7 +118,7 @@ def init(
     gcps: Annotated[Optional[Path], typer.Option(help="Ground control CSV (id,e,n,h,kind).")] = None,
     survey: Annotated[Optional[Path], typer.Option(help="Total-station survey CSV (id,e,n,h,kind).")] = None,
     crs: Annotated[Optional[str], typer.Option(help="EPSG:XXXX of the survey and outputs, or 'auto' (UTM zone of the data).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing project's settings.")] = False,
+    overwrite: Annotated[bool, overwrite_option("Replace an existing project's settings.")] = False,
 ) -> None:
     """Create a project folder with railsight.yaml holding every setting."""
     from railsight.config import settings_for_inputs, validate_crs
@@ -168,12 +149,12 @@ def calibrate(
     square_mm: Annotated[Optional[float], typer.Option("--square-mm", help="Side of one square in mm.")] = None,
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Where to write camera.json.")] = None,
     model: Annotated[str, typer.Option(help="Lens model: opencv (k1 k2 k3 p1 p2) or fisheye.")] = "opencv",
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing camera.json.")] = False,
-    force: Annotated[bool, typer.Option(help="In a project: rerun even if up to date.")] = False,
+    overwrite: Annotated[bool, overwrite_option("Replace an existing camera.json.")] = False,
+    force: Annotated[bool, force_option("In a project: rerun even if up to date.")] = False,
 ) -> None:
     """Calibrate the camera from chessboard photos (Zhang's method, OpenCV)."""
     if images and len(images) == 1 and images[0].is_dir() and (images[0] / "railsight.yaml").is_file():
-        _run_one_stage("calibrate", images[0], force)
+        run_stage_command("calibrate", images[0], force)
         return
     from railsight.stages.calibrate import calibrate_files, parse_pattern
 
@@ -190,82 +171,52 @@ def calibrate(
 
 @app.command()
 def ingest(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+    project: ProjectArg,
+    force: ForceOption = False,
     clock_offset_s: Annotated[
         Optional[float],
         typer.Option("--clock-offset-s", help="GNSS UTC (POSIX seconds) at video time 0; overrides ingest.clock_offset_s."),
     ] = None,
 ) -> None:
     """Decode the video(s), read the GNSS log(s), synchronise, and write per-frame camera positions."""
-    if clock_offset_s is None:
-        _run_one_stage("ingest", project, force)
-        return
-    from railsight.pipeline import run_stage, stage_by_name
-    from railsight.project import open_project
-
-    proj = open_project(project)
-    settings = proj.settings()
-    settings = settings.model_copy(update={"ingest": settings.ingest.model_copy(update={"clock_offset_s": clock_offset_s})})
-    with _progress_bar() as bar:
-        report = run_stage(stage_by_name("ingest"), proj, settings, RichStageProgress(bar, "ingest"), force=force)
-    _print_reports([report])
+    overrides = {} if clock_offset_s is None else {"ingest.clock_offset_s": clock_offset_s}
+    run_stage_command("ingest", project, force, overrides)
 
 
 @app.command()
 def keyframes(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    project: ProjectArg,
     overlap: Annotated[
         Optional[float],
         typer.Option("--overlap", help="Overlap wanted between consecutive key frames, in (0.5, 0.99); overrides keyframes.overlap for this run (the file is not changed)."),
     ] = None,
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+    force: ForceOption = False,
 ) -> None:
     """Select the fewest key frames that overlap by the target (feature-matched homography), undistorted, with masks."""
-    if overlap is None:
-        _run_one_stage("keyframes", project, force)
-        return
-    from railsight.pipeline import run_stage, stage_by_name
-    from railsight.project import open_project
-    from railsight.stages.keyframes import with_overlap
-
-    proj = open_project(project)
-    settings = with_overlap(proj.settings(), overlap)
-    with _progress_bar() as bar:
-        report = run_stage(stage_by_name("keyframes"), proj, settings, RichStageProgress(bar, "keyframes"), force=force)
-    _print_reports([report])
+    overrides = {} if overlap is None else {"keyframes.overlap": overlap}
+    run_stage_command("keyframes", project, force, overrides)
 
 
 @app.command()
-def reconstruct(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
-) -> None:
+def reconstruct(project: ProjectArg, force: ForceOption = False) -> None:
     """Build the 3D model of the key frames (pycolmap SfM), tie it to GNSS and the ground control."""
-    _run_one_stage("reconstruct", project, force)
+    run_stage_command("reconstruct", project, force)
 
 
 @app.command()
 def ortho(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    project: ProjectArg,
     gsd: Annotated[
         Optional[float],
         typer.Option("--gsd", help="Ground sampling distance in metres (default ortho.gsd_m, 0.01); overrides it for this run (the file is not changed)."),
     ] = None,
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+    force: ForceOption = False,
 ) -> None:
     """Render the corridor's true orthophoto and surface model as COGs (ortho/ortho.tif, ortho/dsm.tif)."""
-    from railsight.pipeline import run_stage
-    from railsight.project import open_project
-    from railsight.stages import ortho as ortho_stage
+    from railsight.stages.ortho import require_reconstruction
 
-    proj = open_project(project)
-    settings = proj.settings()
-    if gsd is not None:
-        settings = ortho_stage.with_gsd(settings, gsd)
-    ortho_stage.require_reconstruction(proj)
-    with _progress_bar() as bar:
-        report = run_stage(ortho_stage.STAGE, proj, settings, RichStageProgress(bar, "ortho"), force=force)
+    overrides = {} if gsd is None else {"ortho.gsd_m": gsd}
+    run_stage_command("ortho", project, force, overrides, check=require_reconstruction)
 
 
 @app.command()
@@ -277,12 +228,12 @@ def detect(
     training: Annotated[Optional[Path], typer.Option(help="Training polygons (GeoPackage/GeoJSON, 'class' = track / non-track).")] = None,
     reproject: Annotated[Optional[str], typer.Option(help="Read an ortho in degrees reprojected to this projected CRS (EPSG:XXXX).")] = None,
     line_speed_kph: Annotated[Optional[float], typer.Option("--line-speed-kph", help="With --ortho: line speed for the gauge tolerance class (default 100).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="With --ortho: write into a non-empty output folder.")] = False,
-    force: Annotated[bool, typer.Option(help="In a project: rerun even if up to date.")] = False,
+    overwrite: Annotated[bool, overwrite_option("With --ortho: write into a non-empty output folder.")] = False,
+    force: Annotated[bool, force_option("In a project: rerun even if up to date.")] = False,
     debug: Annotated[bool, typer.Option(help="Also write debug.png: every step of the chain on one window of the ortho (detect.debug).")] = False,
 ) -> None:
     """Find rails, centre lines and gauge (with tolerance classes) in an orthophoto: rails.gpkg and a quick-look PNG."""
-    from railsight.config import Settings, settings_from_mapping, validate_crs
+    from railsight.config import Settings, validate_crs
 
     if reproject is not None:
         reproject = validate_crs(reproject)
@@ -290,11 +241,11 @@ def detect(
     if method is not None:
         if method not in ("railsight", "paper"):
             raise ParameterError(f"--method {method!r}: must be railsight or paper")
-        overrides["method"] = method
+        overrides["detect.method"] = method
     if reproject is not None:
-        overrides["reproject_crs"] = reproject
+        overrides["detect.reproject_crs"] = reproject
     if debug:
-        overrides["debug"] = True
+        overrides["detect.debug"] = True
     if ortho is not None:
         if project is not None:
             raise ParameterError("give a PROJECT or --ortho, not both", hint="see 'railsight detect --help'")
@@ -302,11 +253,10 @@ def detect(
             raise ParameterError("--ortho needs -o OUT_DIR", hint="e.g. railsight detect --ortho ortho.tif -o rails/")
         from railsight.stages.detect import detect_file
 
-        data: dict[str, object] = {"detect": overrides}
         if line_speed_kph is not None:
-            data["project"] = {"line_speed_kph": line_speed_kph}
-        settings = settings_from_mapping(data, source="the command line") if data else Settings()
-        with _progress_bar() as bar:
+            overrides["project.line_speed_kph"] = line_speed_kph
+        settings = Settings().with_overrides(overrides)
+        with progress_bar() as bar:
             result = detect_file(ortho, output, settings, overwrite=overwrite, training=training, progress=RichStageProgress(bar, "detect"))
         for w in result.warnings:
             console.print(f"[yellow]warning:[/yellow] {w}", highlight=False)
@@ -314,89 +264,43 @@ def detect(
         return
     if project is None:
         raise ParameterError("give a PROJECT folder or --ortho ORTHO.tif -o OUT_DIR", hint="see 'railsight detect --help'")
-    from railsight.pipeline import run_stage
-    from railsight.project import open_project
-    from railsight.stages.detect import STAGE as DETECT
-
-    proj = open_project(project)
-    if not (proj.stage_dir("ortho") / "ortho.tif").is_file():
-        from railsight.errors import ProjectError
-
-        raise ProjectError(
-            f"{proj.stage_dir('ortho') / 'ortho.tif'}: no orthophoto in the project",
-            hint=f"run 'railsight run {project} --until ortho', or use 'railsight detect --ortho FILE -o DIR'",
-        )
-    settings = proj.settings()
     if training is not None:
-        overrides["training"] = str(training.resolve())
-    if overrides:
-        settings = settings.model_copy(update={"detect": settings.detect.model_copy(update=overrides)})
-    with _progress_bar() as bar:
-        report = run_stage(DETECT, proj, settings, RichStageProgress(bar, "detect"), force=force)
-    _print_reports([report])
+        overrides["detect.training"] = str(training.resolve())
+    given = project
+    run_stage_command("detect", project, force, overrides, check=lambda proj: _require_ortho(proj, given))
 
 
-def _run_one_stage(name: str, project_dir: Path, force: bool) -> None:
-    from railsight.pipeline import run_stage, stage_by_name
-    from railsight.project import open_project
+def _require_ortho(project: Project, given: Path) -> None:
+    """Refuse ``detect`` in a project without an orthophoto, saying how to get one (for the folder as ``given``)."""
+    from railsight.errors import ProjectError
 
-    project = open_project(project_dir)
-    stage = stage_by_name(name)
-    with _progress_bar() as bar:
-        report = run_stage(stage, project, project.settings(), RichStageProgress(bar, name), force=force)
-    _print_reports([report])
-
-
-def _print_reports(reports: list, project: object | None = None) -> None:
-    table = Table(title="railsight run")
-    table.add_column("stage")
-    table.add_column("outcome")
-    table.add_column("seconds", justify="right")
-    table.add_column("warnings", justify="right")
-    table.add_column("notes")
-    for rep in reports:
-        notes = rep.reason if rep.outcome != "ran" else "; ".join(rep.warnings)
-        style = {"ran": "green", "skipped": "dim", "not applicable": "yellow"}.get(rep.outcome, "")
-        table.add_row(rep.name, f"[{style}]{rep.outcome}[/{style}]" if style else rep.outcome, f"{rep.seconds:.1f}",
-                      str(len(rep.warnings)), notes, end_section=False)
-    ran = [r for r in reports if r.outcome == "ran"]
-    table.add_section()
-    table.add_row("total", f"{len(ran)} ran", f"{sum(r.seconds for r in reports):.1f}", str(sum(len(r.warnings) for r in reports)), "")
-    out.print(table)
-
-
-SchedulerOption = Annotated[
-    str,
-    typer.Option(
-        "--scheduler",
-        help="Where the chunks of a long corridor are mapped: serial (in this process), local (a Dask cluster on this machine), or a Dask scheduler's address tcp://HOST:8786.",
-    ),
-]
-WorkersOption = Annotated[
-    Optional[int], typer.Option("--workers", help="Worker processes of --scheduler local (default: one per chunks.threads CPU cores).")
-]
+    ortho_file = project.stage_dir("ortho") / "ortho.tif"
+    if not ortho_file.is_file():
+        raise ProjectError(
+            f"{ortho_file}: no orthophoto in the project",
+            hint=f"run 'railsight run {given} --until ortho', or use 'railsight detect --ortho FILE -o DIR'",
+        )
 
 
 @app.command()
 def chunks(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    project: ProjectArg,
     scheduler: SchedulerOption = "local",
     workers: WorkersOption = None,
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
+    force: ForceOption = False,
 ) -> None:
     """Cut a long corridor into overlapping chunks and map each (key frames to rails), on a Dask cluster or serially."""
     from railsight.scheduling import Scheduler, use_scheduler
 
-    with use_scheduler(Scheduler.parse(scheduler, workers)):
-        _run_one_stage("chunks", project, force)
+    run_stage_command("chunks", project, force, context=use_scheduler(Scheduler.parse(scheduler, workers)))
 
 
 @app.command()
 def run(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
+    project: ProjectArg,
     from_stage: Annotated[Optional[str], typer.Option("--from", help="First stage to run.")] = None,
     until_stage: Annotated[Optional[str], typer.Option("--until", help="Last stage to run.")] = None,
-    force: Annotated[bool, typer.Option(help="Rerun the selected stages even if up to date.")] = False,
+    force: Annotated[bool, force_option("Rerun the selected stages even if up to date.")] = False,
     scheduler: SchedulerOption = "local",
     workers: WorkersOption = None,
 ) -> None:
@@ -407,17 +311,17 @@ def run(
 
     choice = Scheduler.parse(scheduler, workers)
     proj = open_project(project)
-    with use_scheduler(choice), _progress_bar() as bar:
+    with use_scheduler(choice), progress_bar() as bar:
         reports = run_pipeline(
             proj, from_stage, until_stage, force, progress_for=lambda st: RichStageProgress(bar, st.name)
         )
-    _print_reports(reports)
+    print_reports(reports)
 
 
 @app.command()
 def demo(
     out_dir: Annotated[Path, typer.Argument(help="Folder for the demo campaign and project.")] = Path("demo"),
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = False,
+    overwrite: Annotated[bool, overwrite_option("Replace an existing demo folder.")] = False,
 ) -> None:
     """Simulate the demo corridor, run every stage, evaluate, report, and print where the report is."""
     from railsight.config import settings_for_inputs
@@ -432,11 +336,11 @@ def demo(
     project_dir = out_dir / "project"
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise ParameterError(f"{out_dir}: exists already", hint="use --overwrite, or name another folder")
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         simulate_campaign(campaign_dir, campaign_spec("demo"), RichStageProgress(bar, "simulate"), overwrite=True)
         project = create_project(project_dir, settings_for_inputs(campaign=read_campaign(campaign_dir)), overwrite=True)
         reports = run_everything(project, force=True, progress_for=lambda st: RichStageProgress(bar, st.name))
-    _print_reports(reports)
+    print_reports(reports)
     out.print(f"campaign: [bold]{campaign_dir.resolve()}[/bold]")
     out.print(f"project:  [bold]{project_dir.resolve()}[/bold]")
     folders = {st.name: st.folder for st in tail_stages()}
@@ -455,47 +359,22 @@ def demo(
 
 
 @app.command()
-def evaluate(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
-) -> None:
+def evaluate(project: ProjectArg, force: ForceOption = False) -> None:
     """Accuracy: check points, rails and gauge against the survey (and a simulated campaign's truth) into evaluate/metrics.json."""
     import json
 
-    from railsight.project import open_project
-
-    _run_module_stage("evaluate", project, force)
-    m = json.loads((open_project(project).stage_dir("evaluate") / "metrics.json").read_text(encoding="utf-8"))
+    proj, _ = run_stage_command("evaluate", project, force)
+    m = json.loads((proj.stage_dir("evaluate") / "metrics.json").read_text(encoding="utf-8"))
     ref = m.get("reference", {})
     for key in ("checkpoint_rmse_m", "rail_rmse_m", "gauge_rmse_mm", "completeness", "correctness", "false_detection_m"):
         out.print(f"{key:<20} {m.get(key)!s:<10} {('against the ' + ref[key]) if ref.get(key) else ''}")
 
 
 @app.command()
-def report(
-    project: Annotated[Path, typer.Argument(help="Project folder (made by 'railsight init').")],
-    force: Annotated[bool, typer.Option(help="Rerun even if up to date.")] = False,
-) -> None:
+def report(project: ProjectArg, force: ForceOption = False) -> None:
     """Write report/index.html: one self-contained page (no network needed) of inputs, stages, results and accuracy."""
-    _run_module_stage("report", project, force)
-    from railsight.project import open_project
-
-    out.print(f"report: [bold]{open_project(project).stage_dir('report') / 'index.html'}[/bold]", soft_wrap=True)
-
-
-def _run_module_stage(name: str, project_dir: Path, force: bool):  # type: ignore[no-untyped-def]
-    """Run a stage by its module (it need not be registered in the pipeline yet)."""
-    import importlib
-
-    from railsight.pipeline import run_stage
-    from railsight.project import open_project
-
-    proj = open_project(project_dir)
-    stage = importlib.import_module(f"railsight.stages.{name}").STAGE
-    with _progress_bar() as bar:
-        rep = run_stage(stage, proj, proj.settings(), RichStageProgress(bar, name), force=force)
-    _print_reports([rep])
-    return rep
+    proj, _ = run_stage_command("report", project, force)
+    out.print(f"report: [bold]{proj.stage_dir('report') / 'index.html'}[/bold]", soft_wrap=True)
 
 
 @app.command()
@@ -523,7 +402,7 @@ def study(
                       str(r.get("keyframes")), str(r.get("checkpoint_rmse_truth_m") or r.get("checkpoint_rmse_survey_m")),
                       str(r.get("rail_rmse_m")), str(r.get("pipeline_seconds")))
 
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         runs = run_study(out_dir, v, o, preset=preset, length_m=length_m, seed=seed, until_stage=until_stage,
                          progress_for=lambda st: RichStageProgress(bar, st.name), on_run=row)
     out.print(table)
@@ -538,7 +417,7 @@ def main() -> None:
     try:
         app()
     except RailsightError as exc:
-        console.print(f"[bold red]error:[/bold red] {exc}", highlight=False, soft_wrap=True)
+        print_error(exc)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
         console.print("interrupted")

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -171,7 +173,7 @@ class KeyframesSettings(_Section):
     """Key-frame selection by feature-matched homography overlap (paper section 2.1)."""
 
     overlap: float = Field(
-        0.90, gt=0.5, lt=0.99, description="overlap wanted between consecutive key frames (0.5..0.99; the paper tried 0.85, 0.90, 0.95)"
+        0.90, description="overlap wanted between consecutive key frames (0.5..0.99; the paper tried 0.85, 0.90, 0.95)"
     )
     feature: Literal["sift", "orb"] = Field("orb", description="feature detector/descriptor: orb (fast) or sift")
     match_width: int = Field(480, ge=160, le=1920, description="width of the downscaled gray frames used for matching (px)")
@@ -191,6 +193,14 @@ class KeyframesSettings(_Section):
     initial_step: int = Field(3, ge=1, description="first guess of the key-frame spacing (frames) when nothing predicts it")
     max_gap_s: float = Field(10.0, gt=0, description="a key frame at least this often (s), even when the train stands still")
     jpeg_quality: int = Field(95, ge=50, le=100, description="JPEG quality of the written key frames")
+
+    # A validator rather than Field(gt=, lt=) so that railsight.yaml and --overlap share one message that says the range.
+    @field_validator("overlap")
+    @classmethod
+    def _check_overlap(cls, value: float) -> float:
+        if not (math.isfinite(value) and 0.5 < value < 0.99):
+            raise ValueError("must lie between 0.5 and 0.99 (exclusive); the paper studied 0.85, 0.90 and 0.95")
+        return value
 
 
 class ReconstructSettings(_Section):
@@ -306,7 +316,7 @@ class ReportSettings(_Section):
 class OrthoSettings(_Section):
     """True orthophoto and surface model (DSM) of the corridor, as Cloud Optimized GeoTIFFs."""
 
-    gsd_m: float = Field(0.01, gt=0, description="ground sampling distance of ortho.tif and dsm.tif (m)")
+    gsd_m: float = Field(0.01, description="ground sampling distance of ortho.tif and dsm.tif (m)")
     half_width_m: float = Field(4.0, gt=0, description="corridor half-width either side of the camera track (m)")
     ahead_m: float = Field(6.0, ge=0, description="the corridor goes on this far beyond the last key frame, which looks ahead (m)")
     max_range_m: float = Field(15.0, gt=0, description="ground farther than this from a key frame is not sampled from it (m)")
@@ -333,6 +343,14 @@ class OrthoSettings(_Section):
     seam_tolerance_m: float = Field(
         0.05, gt=0, description="chunked runs: neighbouring chunks whose orthos are shifted, or DSMs differ, by more than this at their seam give a warning (m)"
     )
+
+    # A validator rather than Field(gt=0) so that the message names the command-line option too.
+    @field_validator("gsd_m")
+    @classmethod
+    def _check_gsd(cls, value: float) -> float:
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError("the ground sampling distance must be a positive number of metres (e.g. --gsd 0.01)")
+        return value
 
 
 #: Gauge tolerance table, EN 13848-5 style: per line-speed band (up to ``max_speed_kph``),
@@ -464,6 +482,48 @@ class Settings(_Section):
         payload = {key: getattr(self, key).model_dump(mode="json") for key in ("project", "inputs", name, *more)}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
+    def with_overrides(self, overrides: Mapping[str, Any], source: str = "the command line") -> Settings:
+        """These settings with some values replaced for one run (``railsight.yaml`` is not touched).
+
+        Parameters
+        ----------
+        overrides
+            Dotted setting names and their new values, e.g.
+            ``{"ingest.clock_offset_s": 1.5, "keyframes.overlap": 0.9, "inputs.lever_arm_m.up": -0.5}``.
+            A section left null in the file (such as ``inputs.lever_arm_m``) starts from its defaults.
+        source
+            Where the values came from, named in error messages.
+
+        Returns
+        -------
+        Settings
+            A new, fully validated object; ``self`` is unchanged.
+
+        Raises
+        ------
+        ParameterError
+            Naming the first unknown setting (and the valid keys there) or invalid value, in the
+            words a bad ``railsight.yaml`` gets.
+        """
+        data = self.model_dump()
+        for key, value in overrides.items():
+            *sections, name = key.split(".")
+            node = data
+            for depth, part in enumerate(sections):
+                child = node.get(part, {})
+                if child is None:  # an optional section not set: its defaults, then the override
+                    child = node[part] = {}
+                if not isinstance(child, dict):
+                    where = ".".join(sections[: depth + 1])
+                    raise ParameterError(f"{source}: setting '{where}' has no keys", hint=f"'{key}' is not a setting")
+                node = node.setdefault(part, child)
+            node[name] = value
+        try:
+            return Settings.model_validate(data)
+        except ValidationError as exc:
+            message, hint = _describe_error(exc, source)
+            raise ParameterError(message, hint=hint) from None
+
 
 def _format_location(loc: tuple[int | str, ...]) -> str:
     return ".".join(str(part) for part in loc)
@@ -477,6 +537,16 @@ def _valid_keys(model: type[BaseModel], loc: tuple[int | str, ...]) -> list[str]
         annotation = current.model_fields[part].annotation
         current = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
     return sorted(current.model_fields) if current is not None else []
+
+
+def _describe_error(exc: ValidationError, source: str) -> tuple[str, str | None]:
+    """The message and hint of the first error: a settings file and the command line word it alike."""
+    err = exc.errors()[0]
+    key = _format_location(err["loc"])
+    if err["type"] == "extra_forbidden":
+        valid = ", ".join(_valid_keys(Settings, err["loc"]))
+        return f"{source}: unknown setting '{key}'", f"valid keys here: {valid}"
+    return f"{source}: setting '{key}': {err['msg']}", None
 
 
 def settings_from_mapping(data: dict[str, Any] | None, source: str = CONFIG_FILENAME) -> Settings:
@@ -494,12 +564,8 @@ def settings_from_mapping(data: dict[str, Any] | None, source: str = CONFIG_FILE
     try:
         return Settings.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        key = _format_location(err["loc"])
-        if err["type"] == "extra_forbidden":
-            valid = ", ".join(_valid_keys(Settings, err["loc"]))
-            raise ConfigError(f"{source}: unknown setting '{key}'", hint=f"valid keys here: {valid}") from None
-        raise ConfigError(f"{source}: setting '{key}': {err['msg']}") from None
+        message, hint = _describe_error(exc, source)
+        raise ConfigError(message, hint=hint) from None
 
 
 def load_settings(path: Path) -> Settings:

@@ -153,9 +153,7 @@ def _one_run(
         shutil.rmtree(run_dir)  # a half-done run: start again from nothing
     run_dir.mkdir(parents=True)
     (run_dir / RUNNING).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ\n", time.gmtime()))
-    from railsight.stages.keyframes import with_overlap
-
-    settings = with_overlap(settings_for_inputs(campaign=read_campaign(campaign), camera=camera), overlap)
+    settings = settings_for_inputs(campaign=read_campaign(campaign), camera=camera).with_overrides({"keyframes.overlap": overlap})
     project = create_project(run_dir / "project", settings)
     t0 = time.time()
     reports = run_everything(project, progress_for=progress_for, until_stage=until)

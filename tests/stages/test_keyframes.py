@@ -30,7 +30,7 @@ from railsight.sim.campaign import simulate_campaign, world_spec_for
 from railsight.sim.presets import CampaignSpec, campaign_spec
 from railsight.sim.render import Renderer, RenderSettings
 from railsight.sim.world import World
-from railsight.stages.keyframes import KEYFRAMES_COLUMNS, with_overlap
+from railsight.stages.keyframes import KEYFRAMES_COLUMNS
 
 TARGET = 0.90
 
@@ -152,7 +152,7 @@ def test_overlap_outside_its_range_is_refused(campaigns: dict[int, Path], tmp_pa
     settings = settings_for_inputs(campaign=read_campaign(campaigns[10]))
     for bad in (0.5, 0.3, 0.99, 1.2):
         with pytest.raises(ParameterError, match="between 0.5 and 0.99"):
-            with_overlap(settings, bad)
+            settings.with_overrides({"keyframes.overlap": bad})
     from railsight.config import settings_from_mapping
 
     with pytest.raises(ConfigError, match="keyframes.overlap"):

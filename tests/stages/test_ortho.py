@@ -64,7 +64,7 @@ def truth_project(small_campaign: Path, tmp_path_factory: pytest.TempPathFactory
 @pytest.fixture(scope="module")
 def ortho_done(truth_project: tuple[Project, object]) -> tuple[Project, object]:
     project, settings = truth_project
-    report = run_stage(ortho.STAGE, project, ortho.with_gsd(settings, GSD))  # type: ignore[arg-type]
+    report = run_stage(ortho.STAGE, project, settings.with_overrides({"ortho.gsd_m": GSD}))  # type: ignore[attr-defined]
     assert report.outcome == "ran"
     return project, settings
 
@@ -129,7 +129,7 @@ def test_outputs_are_cogs_a_gis_opens(ortho_done: tuple[Project, object], small_
     look = cv2.imread(str(folder / "quicklook.png"), cv2.IMREAD_UNCHANGED)
     assert look is not None and max(look.shape[:2]) <= project.settings().ortho.quicklook_px + 1
     # Unchanged inputs and settings: the pipeline skips it.
-    assert run_stage(ortho.STAGE, project, ortho.with_gsd(project.settings(), GSD)).outcome == "skipped"
+    assert run_stage(ortho.STAGE, project, project.settings().with_overrides({"ortho.gsd_m": GSD})).outcome == "skipped"
     summary = json.loads((folder / "ortho.json").read_text())
     # No holes inside the corridor where the frames saw the ground: the only cells left empty are the
     # narrow strips the rail heads hide from every camera, and the far corners no frame reached.
@@ -188,7 +188,7 @@ def test_gsd_must_be_positive(truth_project: tuple[Project, object]) -> None:
     _, settings = truth_project
     for bad in (0.0, -0.01, math.nan):
         with pytest.raises(ParameterError, match="--gsd"):
-            ortho.with_gsd(settings, bad)  # type: ignore[arg-type]
+            settings.with_overrides({"ortho.gsd_m": bad})  # type: ignore[attr-defined]
 
 
 def test_gsd_finer_than_the_frames_warns(truth_project: tuple[Project, object], tmp_path: Path) -> None:

@@ -88,29 +88,12 @@ from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "camera_path", "run", "with_overlap"]
+__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "camera_path", "run"]
 
 KEYFRAMES_COLUMNS = ("frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers")
 MIN_FRAMES = 2
 #: Key frames queued for writing at most (each holds a decoded full-size frame).
 MAX_PENDING_WRITES = 8
-
-
-def with_overlap(settings: Settings, overlap: float) -> Settings:
-    """``settings`` with ``keyframes.overlap`` replaced (validated; the file is not touched).
-
-    Raises
-    ------
-    ParameterError
-        If ``overlap`` is not inside (0.5, 0.99).
-    """
-    if not (isinstance(overlap, (int, float)) and math.isfinite(overlap) and 0.5 < overlap < 0.99):
-        raise ParameterError(
-            f"--overlap {overlap}: must lie between 0.5 and 0.99 (exclusive)",
-            hint="the paper studied 0.85, 0.90 and 0.95",
-        )
-    section = KeyframesSettings.model_validate({**settings.keyframes.model_dump(), "overlap": float(overlap)})
-    return settings.model_copy(update={"keyframes": section})
 
 
 def camera_path(project: Project, settings: Settings) -> Path | None:

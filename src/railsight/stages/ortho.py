@@ -105,7 +105,7 @@ from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "run", "with_gsd"]
+__all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "run"]
 
 #: Nodata value of dsm.tif.
 DSM_NODATA = -9999.0
@@ -123,20 +123,6 @@ RAIL_TOP_SMOOTH_M = 10.0
 #: model's own height error at the cameras (what the ortho must match): the 85th percentile's mean
 #: error per campaign is -6..+12 mm, the 60th's -19..-4 mm, the 95th's +4..+24 mm.
 SLEEPER_PERCENTILE = 85.0
-
-
-def with_gsd(settings: Settings, gsd_m: float) -> Settings:
-    """``settings`` with ``ortho.gsd_m`` replaced (the file is not touched).
-
-    Raises
-    ------
-    ParameterError
-        If ``gsd_m`` is not a positive number.
-    """
-    if not (isinstance(gsd_m, (int, float)) and math.isfinite(gsd_m) and gsd_m > 0):
-        raise ParameterError(f"--gsd {gsd_m}: the ground sampling distance must be a positive number of metres", hint="e.g. --gsd 0.01")
-    section = OrthoSettings.model_validate({**settings.ortho.model_dump(), "gsd_m": float(gsd_m)})
-    return settings.model_copy(update={"ortho": section})
 
 
 def require_reconstruction(project: Project) -> Path:

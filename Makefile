@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: install demo test bench clean chromium
+.PHONY: install demo lint test bench clean chromium
 
 install: $(STAMP)
 
@@ -19,7 +19,12 @@ $(STAMP): requirements.lock pyproject.toml
 demo: install
 	$(BIN)/railsight demo $(DEMO_DIR) --overwrite
 
-test: install chromium
+# Style and types first (settings in pyproject.toml): a lint or type error fails the tests before they run.
+lint: install
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/mypy src
+
+test: install lint chromium
 	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 tests
 
 # Headless Chromium for the report's render test: Debian's package, installed when

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
@@ -70,17 +70,17 @@ def _root(
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the campaign into (must not exist, or use --overwrite).")],
     preset: Annotated[str, typer.Option(help="Scenario: demo, paper-10kph, paper-30kph, test-small, test-curve, two-track.")] = "demo",
-    speed_kph: Annotated[Optional[float], typer.Option("--speed-kph", help="Train speed in km/h (paper: 10, 20, 30, 40).")] = None,
-    length_m: Annotated[Optional[float], typer.Option("--length-m", help="Length of the simulated corridor in metres.")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="Random seed; the same seed gives the same campaign.")] = None,
-    radius_m: Annotated[Optional[float], typer.Option("--radius-m", help="Radius of the circular curve in metres (>= 100; 0 = straight).")] = None,
-    crs: Annotated[Optional[str], typer.Option(help="Projected CRS of the world and the survey files, e.g. EPSG:32636.")] = None,
-    gnss_noise: Annotated[Optional[str], typer.Option("--gnss-noise", help="GNSS noise model: rtk (about 2 cm), float (about 10 cm) or standalone (about 2 m, drifting).")] = None,
-    gnss_rate_hz: Annotated[Optional[float], typer.Option("--gnss-rate-hz", help="GNSS fix rate, 1 to 10 Hz.")] = None,
-    second_track: Annotated[Optional[bool], typer.Option("--second-track/--single-track", help="Add a second track 4.5 m beside the first.")] = None,
-    gauge_defect: Annotated[Optional[bool], typer.Option("--gauge-defect/--no-gauge-defect", help="Add a +20 mm gauge widening over 8 m.")] = None,
-    gcp_spacing_m: Annotated[Optional[float], typer.Option("--gcp-spacing-m", help="Distance between ground control targets along the line.")] = None,
-    randomize: Annotated[Optional[int], typer.Option("--randomize", help="Draw the set-up (lens, mounting, lever arm, speed profile, GNSS, clock, targets) from this seed, on the preset's corridor; truth/campaign.json says what was drawn.")] = None,
+    speed_kph: Annotated[float | None, typer.Option("--speed-kph", help="Train speed in km/h (paper: 10, 20, 30, 40).")] = None,
+    length_m: Annotated[float | None, typer.Option("--length-m", help="Length of the simulated corridor in metres.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed; the same seed gives the same campaign.")] = None,
+    radius_m: Annotated[float | None, typer.Option("--radius-m", help="Radius of the circular curve in metres (>= 100; 0 = straight).")] = None,
+    crs: Annotated[str | None, typer.Option(help="Projected CRS of the world and the survey files, e.g. EPSG:32636.")] = None,
+    gnss_noise: Annotated[str | None, typer.Option("--gnss-noise", help="GNSS noise model: rtk (about 2 cm), float (about 10 cm) or standalone (about 2 m, drifting).")] = None,
+    gnss_rate_hz: Annotated[float | None, typer.Option("--gnss-rate-hz", help="GNSS fix rate, 1 to 10 Hz.")] = None,
+    second_track: Annotated[bool | None, typer.Option("--second-track/--single-track", help="Add a second track 4.5 m beside the first.")] = None,
+    gauge_defect: Annotated[bool | None, typer.Option("--gauge-defect/--no-gauge-defect", help="Add a +20 mm gauge widening over 8 m.")] = None,
+    gcp_spacing_m: Annotated[float | None, typer.Option("--gcp-spacing-m", help="Distance between ground control targets along the line.")] = None,
+    randomize: Annotated[int | None, typer.Option("--randomize", help="Draw the set-up (lens, mounting, lever arm, speed profile, GNSS, clock, targets) from this seed, on the preset's corridor; truth/campaign.json says what was drawn.")] = None,
     overwrite: Annotated[bool, overwrite_option("Replace OUT_DIR if it exists.")] = False,
 ) -> None:
     """Write a synthetic field campaign (video, GNSS, chessboards, GCPs, survey) with its exact truth."""
@@ -111,13 +111,13 @@ def simulate(
 @app.command()
 def init(
     project: Annotated[Path, typer.Argument(help="Project folder to create.")],
-    campaign: Annotated[Optional[Path], typer.Option(help="Campaign folder laid out as DESIGN.md describes.")] = None,
-    video: Annotated[Optional[list[Path]], typer.Option(help="Video file(s), if no --campaign.")] = None,
-    gnss: Annotated[Optional[list[Path]], typer.Option(help="GNSS log(s): NMEA, GPX, CSV or the GoPro MP4 itself.")] = None,
-    camera: Annotated[Optional[Path], typer.Option(help="camera.json from an earlier calibration.")] = None,
-    gcps: Annotated[Optional[Path], typer.Option(help="Ground control CSV (id,e,n,h,kind).")] = None,
-    survey: Annotated[Optional[Path], typer.Option(help="Total-station survey CSV (id,e,n,h,kind).")] = None,
-    crs: Annotated[Optional[str], typer.Option(help="EPSG:XXXX of the survey and outputs, or 'auto' (UTM zone of the data).")] = None,
+    campaign: Annotated[Path | None, typer.Option(help="Campaign folder laid out as DESIGN.md describes.")] = None,
+    video: Annotated[list[Path] | None, typer.Option(help="Video file(s), if no --campaign.")] = None,
+    gnss: Annotated[list[Path] | None, typer.Option(help="GNSS log(s): NMEA, GPX, CSV or the GoPro MP4 itself.")] = None,
+    camera: Annotated[Path | None, typer.Option(help="camera.json from an earlier calibration.")] = None,
+    gcps: Annotated[Path | None, typer.Option(help="Ground control CSV (id,e,n,h,kind).")] = None,
+    survey: Annotated[Path | None, typer.Option(help="Total-station survey CSV (id,e,n,h,kind).")] = None,
+    crs: Annotated[str | None, typer.Option(help="EPSG:XXXX of the survey and outputs, or 'auto' (UTM zone of the data).")] = None,
     overwrite: Annotated[bool, overwrite_option("Replace an existing project's settings.")] = False,
 ) -> None:
     """Create a project folder with railsight.yaml holding every setting."""
@@ -144,10 +144,10 @@ def init(
 
 @app.command()
 def calibrate(
-    images: Annotated[Optional[list[Path]], typer.Argument(help="Chessboard photos, or a project folder.")] = None,
-    pattern: Annotated[Optional[str], typer.Option(help="Inner corners as COLSxROWS, e.g. 9x6.")] = None,
-    square_mm: Annotated[Optional[float], typer.Option("--square-mm", help="Side of one square in mm.")] = None,
-    output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Where to write camera.json.")] = None,
+    images: Annotated[list[Path] | None, typer.Argument(help="Chessboard photos, or a project folder.")] = None,
+    pattern: Annotated[str | None, typer.Option(help="Inner corners as COLSxROWS, e.g. 9x6.")] = None,
+    square_mm: Annotated[float | None, typer.Option("--square-mm", help="Side of one square in mm.")] = None,
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Where to write camera.json.")] = None,
     model: Annotated[str, typer.Option(help="Lens model: opencv (k1 k2 k3 p1 p2) or fisheye.")] = "opencv",
     overwrite: Annotated[bool, overwrite_option("Replace an existing camera.json.")] = False,
     force: Annotated[bool, force_option("In a project: rerun even if up to date.")] = False,
@@ -174,7 +174,7 @@ def ingest(
     project: ProjectArg,
     force: ForceOption = False,
     clock_offset_s: Annotated[
-        Optional[float],
+        float | None,
         typer.Option("--clock-offset-s", help="GNSS UTC (POSIX seconds) at video time 0; overrides ingest.clock_offset_s."),
     ] = None,
 ) -> None:
@@ -187,7 +187,7 @@ def ingest(
 def keyframes(
     project: ProjectArg,
     overlap: Annotated[
-        Optional[float],
+        float | None,
         typer.Option("--overlap", help="Overlap wanted between consecutive key frames, in (0.5, 0.99); overrides keyframes.overlap for this run (the file is not changed)."),
     ] = None,
     force: ForceOption = False,
@@ -207,7 +207,7 @@ def reconstruct(project: ProjectArg, force: ForceOption = False) -> None:
 def ortho(
     project: ProjectArg,
     gsd: Annotated[
-        Optional[float],
+        float | None,
         typer.Option("--gsd", help="Ground sampling distance in metres (default ortho.gsd_m, 0.01); overrides it for this run (the file is not changed)."),
     ] = None,
     force: ForceOption = False,
@@ -221,13 +221,13 @@ def ortho(
 
 @app.command()
 def detect(
-    project: Annotated[Optional[Path], typer.Argument(help="Project folder (uses its ortho/ortho.tif); omit with --ortho.")] = None,
-    ortho: Annotated[Optional[Path], typer.Option("--ortho", help="Any georeferenced orthophoto (GeoTIFF) instead of a project's.")] = None,
-    output: Annotated[Optional[Path], typer.Option("-o", "--output", help="With --ortho: folder for rails.gpkg, quicklook.png, detect.json.")] = None,
-    method: Annotated[Optional[str], typer.Option(help="railsight (default) or paper (the plain chain); overrides detect.method.")] = None,
-    training: Annotated[Optional[Path], typer.Option(help="Training polygons (GeoPackage/GeoJSON, 'class' = track / non-track).")] = None,
-    reproject: Annotated[Optional[str], typer.Option(help="Read an ortho in degrees reprojected to this projected CRS (EPSG:XXXX).")] = None,
-    line_speed_kph: Annotated[Optional[float], typer.Option("--line-speed-kph", help="With --ortho: line speed for the gauge tolerance class (default 100).")] = None,
+    project: Annotated[Path | None, typer.Argument(help="Project folder (uses its ortho/ortho.tif); omit with --ortho.")] = None,
+    ortho: Annotated[Path | None, typer.Option("--ortho", help="Any georeferenced orthophoto (GeoTIFF) instead of a project's.")] = None,
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="With --ortho: folder for rails.gpkg, quicklook.png, detect.json.")] = None,
+    method: Annotated[str | None, typer.Option(help="railsight (default) or paper (the plain chain); overrides detect.method.")] = None,
+    training: Annotated[Path | None, typer.Option(help="Training polygons (GeoPackage/GeoJSON, 'class' = track / non-track).")] = None,
+    reproject: Annotated[str | None, typer.Option(help="Read an ortho in degrees reprojected to this projected CRS (EPSG:XXXX).")] = None,
+    line_speed_kph: Annotated[float | None, typer.Option("--line-speed-kph", help="With --ortho: line speed for the gauge tolerance class (default 100).")] = None,
     overwrite: Annotated[bool, overwrite_option("With --ortho: write into a non-empty output folder.")] = False,
     force: Annotated[bool, force_option("In a project: rerun even if up to date.")] = False,
     debug: Annotated[bool, typer.Option(help="Also write debug.png: every step of the chain on one window of the ortho (detect.debug).")] = False,
@@ -298,8 +298,8 @@ def chunks(
 @app.command()
 def run(
     project: ProjectArg,
-    from_stage: Annotated[Optional[str], typer.Option("--from", help="First stage to run.")] = None,
-    until_stage: Annotated[Optional[str], typer.Option("--until", help="Last stage to run.")] = None,
+    from_stage: Annotated[str | None, typer.Option("--from", help="First stage to run.")] = None,
+    until_stage: Annotated[str | None, typer.Option("--until", help="Last stage to run.")] = None,
     force: Annotated[bool, force_option("Rerun the selected stages even if up to date.")] = False,
     scheduler: SchedulerOption = "local",
     workers: WorkersOption = None,
@@ -384,8 +384,8 @@ def study(
     overlaps: Annotated[str, typer.Option(help="Key-frame overlaps, comma-separated (0.5..0.99).")] = "0.85,0.90,0.95",
     preset: Annotated[str, typer.Option(help="Simulated scenario (see 'railsight simulate --help').")] = "demo",
     length_m: Annotated[float, typer.Option("--length-m", help="Corridor length per run in metres (short keeps the study practical).")] = 40.0,
-    seed: Annotated[Optional[int], typer.Option(help="Random seed of the simulated campaigns.")] = None,
-    until_stage: Annotated[Optional[str], typer.Option("--until", help="Last pipeline stage to run (evaluate and report always run).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed of the simulated campaigns.")] = None,
+    until_stage: Annotated[str | None, typer.Option("--until", help="Last pipeline stage to run (evaluate and report always run).")] = None,
 ) -> None:
     """Simulate and run the pipeline for every speed × overlap, and draw the paper's Fig. 5 from the runs."""
     from railsight.study import parse_list, run_study

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Optional
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -54,7 +54,7 @@ SchedulerOption = Annotated[
     ),
 ]
 WorkersOption = Annotated[
-    Optional[int], typer.Option("--workers", help="Worker processes of --scheduler local (default: one per chunks.threads CPU cores).")
+    int | None, typer.Option("--workers", help="Worker processes of --scheduler local (default: one per chunks.threads CPU cores).")
 ]
 
 

@@ -14,7 +14,7 @@ def test_yaml_lists_every_setting_and_round_trips() -> None:
     data = yaml.safe_load(text)
     assert settings_from_mapping(data) == Settings()
     # Every field of every section is written out, not only non-defaults.
-    for section, model in Settings.model_fields.items():
+    for section in Settings.model_fields:
         assert section in data
         for key in getattr(Settings(), section).__class__.model_fields:
             assert key in data[section]

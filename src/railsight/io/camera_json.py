@@ -175,7 +175,9 @@ def record_from_dict(data: Any, source: str = "camera.json") -> CameraRecord:
     intr = {k: _number(data, k, source, positive=k in ("fx", "fy")) for k in _INTRINSIC_KEYS}
     dist = {k: _number(data, k, source) for k in _DIST_KEYS[model]}
     try:
-        camera: AnyCamera = (FisheyeModel if model == "fisheye" else CameraModel)(**size, **intr, **dist)
+        camera: AnyCamera = (FisheyeModel if model == "fisheye" else CameraModel)(
+            width=size["width"], height=size["height"], **intr, **dist
+        )
     except RailsightError as exc:
         raise FormatError(f"{source}: {exc.message}") from None
     per_view = _mapping(data, "per_view_rms_px", source)

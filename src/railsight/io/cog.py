@@ -93,14 +93,15 @@ def _halve(data: NDArray[np.float32], weight: NDArray[np.float32]) -> tuple[NDAr
     h, w = weight.shape
     ph, pw = h % 2, w % 2
     if ph or pw:
-        data = cv2.copyMakeBorder(data, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=0)
-        weight = cv2.copyMakeBorder(weight, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=0)
+        # OpenCV keeps float32, so np.asarray only narrows the stubs' MatLike (no copy).
+        data = np.asarray(cv2.copyMakeBorder(data, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=0), dtype=np.float32)
+        weight = np.asarray(cv2.copyMakeBorder(weight, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=0), dtype=np.float32)
         h, w = h + ph, w + pw
     size = (w // 2, h // 2)
-    out = cv2.resize(data, size, interpolation=cv2.INTER_AREA)
+    out = np.asarray(cv2.resize(data, size, interpolation=cv2.INTER_AREA), dtype=np.float32)
     if out.ndim == 2:
         out = out[..., None]
-    return out, cv2.resize(weight, size, interpolation=cv2.INTER_AREA)
+    return out, np.asarray(cv2.resize(weight, size, interpolation=cv2.INTER_AREA), dtype=np.float32)
 
 
 _VRT_TYPES = {"uint8": "Byte", "float32": "Float32", "uint16": "UInt16", "int16": "Int16", "float64": "Float64"}

@@ -261,7 +261,8 @@ class OrthoReader:
             bands = data if layout == "rgb" else np.repeat(data[:1], 3, axis=0)
         import cv2
 
-        img = cv2.merge([np.ascontiguousarray(b) for b in bands])  # bands-last, faster than a numpy transpose
+        # bands-last, faster than a numpy transpose; uint8 already (16-bit data was scaled above), so no copy
+        img = np.asarray(cv2.merge([np.ascontiguousarray(b) for b in bands]), dtype=np.uint8)
         if layout != "rgba" and not ok.all():
             img[~ok] = 0  # nodata pixels carry the nodata value; RGBA's are zero already or ignored by mask
         if out_shape is not None or (c0, r0, c1, r1) == (col, row, col + width, row + height):

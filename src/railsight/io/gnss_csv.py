@@ -36,10 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from railsight.core.gnss import GnssFixes, GnssReadStats, wgs84_transformer
 from railsight.errors import FormatError, InputError, ParameterError
 from railsight.io.atomic import atomic_path
 from railsight.io.gpx import _iso, parse_iso_utc
-from railsight.core.gnss import GnssFixes, GnssReadStats, wgs84_transformer
 
 __all__ = ["read_gnss_csv", "write_gnss_csv"]
 
@@ -184,17 +184,17 @@ def read_gnss_csv(
     if not rows:
         raise FormatError(f"no usable fix in GNSS CSV {p} ({stats.lines} rows, {stats.dropped_quality} below quality)")
     arr = np.array(rows, dtype=np.float64)
-    lat, lon, h = arr[:, 1], arr[:, 2], arr[:, 3]
+    lat, lon, height = arr[:, 1], arr[:, 2], arr[:, 3]
     if projected:
         tr = wgs84_transformer(crs, inverse=False)  # type: ignore[arg-type]
         # A missing height must not poison the horizontal conversion: convert at 0 and restore NaN.
-        h_in = np.where(np.isfinite(h), h, 0.0)
+        h_in = np.where(np.isfinite(height), height, 0.0)
         lon, lat, h_out = (np.asarray(v, float) for v in tr.transform(arr[:, 2], arr[:, 1], h_in))
-        h = np.where(np.isfinite(h), h_out, np.nan)
+        height = np.where(np.isfinite(height), h_out, np.nan)
         if not (np.all(np.isfinite(lat)) and np.all(np.isfinite(lon))):
             raise FormatError(f"GNSS CSV {p}: e,n do not convert from {crs} to latitude/longitude", "check the CRS")
     fixes = GnssFixes(
-        utc=arr[:, 0], lat=lat, lon=lon, h=h,
+        utc=arr[:, 0], lat=lat, lon=lon, h=height,
         quality=arr[:, 4].astype(np.int16), hdop=arr[:, 5], nsat=arr[:, 6].astype(np.int16),
         speed_mps=arr[:, 7], course_deg=arr[:, 8],
     )

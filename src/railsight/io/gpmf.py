@@ -38,7 +38,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -391,7 +391,8 @@ def encode_klv(
         if isinstance(values, str) and type_char == "c":
             payload, size = values.encode("latin-1"), 1
         else:
-            strings = [values] if isinstance(values, str) else list(values)  # type: ignore[arg-type]
+            # c, U and F take a str or a list of str (see ``values``): narrow the ArrayLike union to that.
+            strings: list[str] = [values] if isinstance(values, str) else list(cast(Sequence[str], values))
             size = width or max((len(s) for s in strings), default=0)
             payload = b"".join(s.encode("latin-1").ljust(size, b"\0")[:size] for s in strings)
     elif type_char == "?":

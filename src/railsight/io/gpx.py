@@ -32,9 +32,9 @@ import defusedxml
 import defusedxml.ElementTree as DET
 import numpy as np
 
+from railsight.core.gnss import GnssFixes, GnssReadStats
 from railsight.errors import FormatError, InputError
 from railsight.io.atomic import atomic_path
-from railsight.core.gnss import GnssFixes, GnssReadStats
 
 __all__ = ["parse_iso_utc", "read_gpx", "write_gpx"]
 
@@ -47,7 +47,7 @@ _FIX_IN = {"none": 0, "2d": 1, "3d": 1, "dgps": 2, "pps": 3}
 
 def _iso(utc: float) -> str:
     us = int(round(utc * 1e6))
-    t = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc) + _dt.timedelta(microseconds=us)
+    t = _dt.datetime(1970, 1, 1, tzinfo=_dt.UTC) + _dt.timedelta(microseconds=us)
     return t.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
@@ -70,8 +70,8 @@ def parse_iso_utc(text: str) -> float:
             s = head + "." + frac[:6] + frac[digits:]
     t = _dt.datetime.fromisoformat(s)
     if t.tzinfo is None:
-        t = t.replace(tzinfo=_dt.timezone.utc)
-    return (t - _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)).total_seconds()
+        t = t.replace(tzinfo=_dt.UTC)
+    return (t - _dt.datetime(1970, 1, 1, tzinfo=_dt.UTC)).total_seconds()
 
 
 def write_gpx(path: str | os.PathLike[str], fixes: GnssFixes, name: str = "railsight") -> Path:

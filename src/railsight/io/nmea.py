@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from railsight.core.gnss import GnssFixes, GnssReadStats
 from railsight.errors import FormatError, InputError, ParameterError
 from railsight.io.atomic import atomic_path
-from railsight.core.gnss import GnssFixes, GnssReadStats
 
 __all__ = ["checksum", "format_gga", "format_rmc", "parse_nmea_text", "read_nmea", "write_nmea"]
 
@@ -95,7 +95,7 @@ def format_rmc(utc: float, lat: float, lon: float, speed_mps: float, course_deg:
     """Return one RMC sentence (NMEA 2.3 with mode indicator); date from ``utc``."""
     la, ns = _fmt_angle(lat, 2, "N", "S")
     lo, ew = _fmt_angle(lon, 3, "E", "W")
-    day = _dt.datetime.fromtimestamp(math.floor(utc / _DAY) * _DAY, tz=_dt.timezone.utc)
+    day = _dt.datetime.fromtimestamp(math.floor(utc / _DAY) * _DAY, tz=_dt.UTC)
     status = "A" if quality > 0 else "V"
     mode = {0: "N", 1: "A", 2: "D", 4: "R", 5: "F"}.get(int(quality), "A")
     sog = "" if not math.isfinite(speed_mps) else f"{speed_mps / KNOT_MPS:.3f}"

@@ -109,7 +109,8 @@ class SurveyPoints:
     def concat(parts: list[SurveyPoints]) -> SurveyPoints:
         """Join several records (ids must stay unique for writing)."""
         if not parts:
-            return SurveyPoints(np.zeros(0, str), [], [], [], np.zeros(0, str))
+            empty = np.zeros(0, np.float64)
+            return SurveyPoints(np.zeros(0, str), empty, empty.copy(), empty.copy(), np.zeros(0, str))
         return SurveyPoints(
             np.concatenate([p.id for p in parts]),
             np.concatenate([p.e for p in parts]),
@@ -252,7 +253,8 @@ def read_survey_csv(path: str | os.PathLike[str], default_kind: str = "gcp") -> 
         raise FormatError(f"survey CSV {p} line {reader.line_num}: {exc}") from exc
     if not ids:
         raise FormatError(f"survey CSV {p} has no points", "add rows id,e,n,h[,kind]")
-    return SurveyPoints(np.array(ids, dtype=str), cols[0], cols[1], cols[2], np.array(kinds, dtype=str))
+    e, n, h = (np.array(c, dtype=np.float64) for c in cols)
+    return SurveyPoints(np.array(ids, dtype=str), e, n, h, np.array(kinds, dtype=str))
 
 
 def write_survey_csv(path: str | os.PathLike[str], points: SurveyPoints, decimals: int = 4) -> Path:

@@ -66,7 +66,7 @@ class GroundModel:
 
     def image_to_ground(self, uv: FloatArray) -> FloatArray:
         """Ground ``(X, Y)`` in metres of image points ``(N, 2)``."""
-        H = np.linalg.inv(self.ground_to_image)
+        H = np.asarray(np.linalg.inv(self.ground_to_image), dtype=np.float64)
         return _apply(H, np.asarray(uv, dtype=np.float64))
 
     def ground_to_image_pts(self, xy: FloatArray) -> FloatArray:
@@ -314,11 +314,11 @@ def birdseye(
     M, to_ground, (w, h), origin = view_transform(model, params)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     rgb = cv2.warpPerspective(image, M, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    valid_src = np.full(image.shape[:2], 255, np.uint8)
+    valid_src: NDArray[np.uint8] = np.full(image.shape[:2], 255, np.uint8)
     if invalid is not None:
         valid_src[invalid] = 0
     # erode by one pixel so the interpolated border (half photo, half black) is no-data too
-    valid_src = cv2.erode(valid_src, np.ones((3, 3), np.uint8))
+    valid_src = np.asarray(cv2.erode(valid_src, np.ones((3, 3), np.uint8)), dtype=np.uint8)
     valid = cv2.warpPerspective(valid_src, M, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0) > 0
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     X = to_ground[0, 0] * cols + to_ground[0, 1] * rows + to_ground[0, 2]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import cv2
 import numpy as np
@@ -34,6 +34,8 @@ from railsight.core.lens import CameraModel, Intrinsics, ValidField, distort_nor
 from railsight.errors import ParameterError, ProcessingError
 
 FloatArray = NDArray[np.float64]
+#: The pixel type of an image to undistort (OpenCV remaps integer and floating images).
+_PixelT = TypeVar("_PixelT", bound=np.integer[Any] | np.floating[Any])
 LensModelName = Literal["opencv", "fisheye"]
 
 #: Names of the intrinsics whose standard deviations are reported, per model.
@@ -255,7 +257,7 @@ def _fisheye_project(obj: FloatArray, rvec: FloatArray, tvec: FloatArray, params
     fx, fy, cx, cy = params[:4]
     k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvec.reshape(3, 1), tvec.reshape(3, 1), k, params[4:8].copy())
-    return proj.reshape(-1, 2)
+    return np.asarray(proj, dtype=np.float64).reshape(-1, 2)
 
 
 def _fisheye_std(
@@ -332,7 +334,7 @@ def _fisheye_fit(
     last_error = "the fit ran off to an impossible lens"
     for k_start, start_flags in starts:
         try:
-            _rms, k, dist, rvecs, tvecs = cv2.fisheye.calibrate(
+            _rms, k_fit, dist_fit, rvecs, tvecs = cv2.fisheye.calibrate(
                 [o.reshape(-1, 1, 3) for o in obj],
                 [i.reshape(-1, 1, 2) for i in img],
                 (width, height),
@@ -344,10 +346,10 @@ def _fisheye_fit(
         except cv2.error as exc:
             last_error = str(exc).strip().splitlines()[-1]
             continue
-        k = np.asarray(k, dtype=np.float64)
-        dist = np.asarray(dist, dtype=np.float64).ravel()
+        k = np.asarray(k_fit, dtype=np.float64)
+        dist = np.asarray(dist_fit, dtype=np.float64).ravel()
         if _fisheye_plausible(k, dist, width, height):
-            return k, dist, rvecs, tvecs
+            return k, dist, tuple(np.asarray(r, dtype=np.float64) for r in rvecs), tuple(np.asarray(t, dtype=np.float64) for t in tvecs)
     raise ProcessingError(
         f"OpenCV could not calibrate the fisheye model from {len(obj)} views ({last_error})",
         hint="use more views that tilt the board and reach the image corners, or model: opencv for a narrow lens",
@@ -389,7 +391,8 @@ def calibrate(
         raise ProcessingError(f"calibration needs at least 3 views, got {len(obj)}")
     if model == "opencv":
         try:
-            rms, k, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(
+            # OpenCV takes None for "no initial camera matrix / distortion"; its stubs do not.
+            rms, k, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(  # type: ignore[call-overload]
                 [o.astype(np.float32) for o in obj],
                 [i.astype(np.float32) for i in img],
                 (width, height),
@@ -826,8 +829,11 @@ def undistortion_maps(
     return UndistortionMaps(map_x, map_y, valid, k_new)
 
 
-def undistort_image(image: NDArray[np.generic], maps: UndistortionMaps) -> NDArray[np.generic]:
+def undistort_image(image: NDArray[_PixelT], maps: UndistortionMaps) -> NDArray[_PixelT]:
     """Undistort ``image`` with ``maps``; pixels outside the valid field are black (0)."""
-    out = cv2.remap(image, maps.map_x, maps.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    # remap keeps the image's type: np.asarray only narrows OpenCV's MatLike (no copy).
+    out = np.asarray(
+        cv2.remap(image, maps.map_x, maps.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0), dtype=image.dtype
+    )
     out[~maps.valid] = 0
     return out

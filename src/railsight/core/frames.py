@@ -56,7 +56,7 @@ def ground_mask(
     if image is not None:
         lit = (image > 12).astype(np.uint8)
         margin = max(3, width // 60)
-        lit = cv2.erode(lit, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
+        lit = np.asarray(cv2.erode(lit, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)), dtype=np.uint8)
         mask[lit == 0] = 0
     return mask
 
@@ -183,7 +183,7 @@ class GroundFlow:
         coef = np.zeros((basis.shape[1], 2))
         for _ in range(6):
             sw = np.sqrt(w)[:, None]
-            coef = np.linalg.lstsq(basis * sw, target * sw, rcond=None)[0]
+            coef = np.asarray(np.linalg.lstsq(basis * sw, target * sw, rcond=None)[0], dtype=np.float64)
             w = _tukey_weights(np.linalg.norm(target - basis @ coef, axis=1), 0.02)
         if self._coef is None:  # the first fit's unit is this pair's median flow
             self._scale = float(np.median(np.linalg.norm(f, axis=1)))
@@ -436,7 +436,7 @@ class MotionMeter:
         self._fraction = ground_fraction
         self._points = max_points
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="motion") if threaded else None
-        self._prev: tuple[int, float, NDArray[np.uint8]] | None = None
+        self._prev: tuple[int, float, GrayLike] | None = None
         self._flow: GroundFlow | None = None
         self._pairs: list[tuple[float, float, Future[NDArray[np.float32]] | NDArray[np.float32]]] = []
 

@@ -163,8 +163,7 @@ def tiles_over_cores(grid: Grid, cores: Sequence[Any], tile: int) -> list[tuple[
         r1 = min(-(-grid.height // tile), int(math.floor((grid.y0 - miny) / g / tile)) + 1)
         if c1 <= c0 or r1 <= r0:
             continue
-        tc, tr = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
-        tc, tr = tc.ravel(), tr.ravel()
+        tc, tr = (ix.ravel() for ix in np.meshgrid(np.arange(c0, c1), np.arange(r0, r1)))
         boxes = shapely.box(grid.x0 + tc * tile * g, grid.y0 - (tr + 1) * tile * g, grid.x0 + (tc + 1) * tile * g, grid.y0 - tr * tile * g)
         hit = shapely.intersects(core, boxes)
         for c, r in zip(tc[hit].tolist(), tr[hit].tolist(), strict=True):
@@ -348,7 +347,8 @@ def seam_check(
     warp = np.array([[1, 0, sx], [0, 1, sy]], np.float32)
     try:
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-5)
-        cc, warp = cv2.findTransformECC(a, b, warp, cv2.MOTION_TRANSLATION, criteria, m8, 3)
+        cc, found = cv2.findTransformECC(a, b, warp, cv2.MOTION_TRANSLATION, criteria, m8, 3)
+        warp = np.asarray(found, dtype=np.float32)  # OpenCV returns the float32 warp it was given
         # Only a refinement: a jump of more than a pixel from phase correlation's answer is not trusted.
         if math.hypot(float(warp[0, 2]) - sx, float(warp[1, 2]) - sy) <= 1.0:
             sx, sy, ecc = float(warp[0, 2]), float(warp[1, 2]), float(cc)

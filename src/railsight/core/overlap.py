@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import cv2
+import cv2.typing
 import numpy as np
 from numpy.typing import NDArray
 
@@ -179,7 +180,7 @@ class Features:
     """Key points (pixel coordinates, ``(N, 2)`` float32) and their descriptors."""
 
     points: NDArray[np.float32]
-    descriptors: NDArray[np.generic] | None
+    descriptors: cv2.typing.MatLike | None  # as detectAndCompute returns them: uint8 (ORB) or float32 (SIFT)
     kind: FeatureKind
 
     def __len__(self) -> int:
@@ -201,9 +202,9 @@ def make_detector(kind: FeatureKind = "orb", max_features: int = 500, levels: in
         bed, so four levels (1.7×) suffice; each level costs detection time.
     """
     if kind == "sift":
-        return cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
+        return cv2.SIFT.create(nfeatures=max_features, contrastThreshold=0.02)
     if kind == "orb":
-        return cv2.ORB_create(nfeatures=max_features, scaleFactor=1.2, nlevels=levels, edgeThreshold=15, patchSize=15, fastThreshold=10)
+        return cv2.ORB.create(nfeatures=max_features, scaleFactor=1.2, nlevels=levels, edgeThreshold=15, patchSize=15, fastThreshold=10)
     raise ParameterError(f"feature {kind!r} is not sift or orb")
 
 
@@ -345,11 +346,11 @@ def coverage_share(
     is sampled every ``step`` pixels; ``target_valid``'s pixel ``(0, 0)`` is
     target pixel ``-offset``.
     """
-    v, u = np.nonzero(region[::step, ::step])
-    if u.size == 0:
+    rows, cols = np.nonzero(region[::step, ::step])
+    if cols.size == 0:
         return 0.0
-    u = u.astype(np.float64) * step
-    v = v.astype(np.float64) * step
+    u = cols.astype(np.float64) * step
+    v = rows.astype(np.float64) * step
     x = H[0, 0] * u + H[0, 1] * v + H[0, 2]
     y = H[1, 0] * u + H[1, 1] * v + H[1, 2]
     w = H[2, 0] * u + H[2, 1] * v + H[2, 2]

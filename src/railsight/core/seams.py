@@ -587,8 +587,8 @@ def merge_detections(
         a, b = prepared[i], prepared[i + 1]
         cut = _cut_line(cores[i], cores[i + 1], i)
         s_cut = float(path.chainage(np.asarray(cut.centroid.coords))[0])
-        cross_a = {t: c for t, v in a.centres.items() if (c := next((x for x in map(lambda l: _crossing(l, cut), v) if x), None))}
-        cross_b = {t: c for t, v in b.centres.items() if (c := next((x for x in map(lambda l: _crossing(l, cut), v) if x), None))}
+        cross_a = {t: c for t, v in a.centres.items() if (c := next((x for x in map(lambda centre_line: _crossing(centre_line, cut), v) if x), None))}
+        cross_b = {t: c for t, v in b.centres.items() if (c := next((x for x in map(lambda centre_line: _crossing(centre_line, cut), v) if x), None))}
         cands = []
         for ta_, (pa, ua) in cross_a.items():
             for tb_, (pb, ub) in cross_b.items():
@@ -598,12 +598,12 @@ def merge_detections(
         used_a: set[int] = set()
         used_b: set[int] = set()
         pairs: list[tuple[int, int, float | None]] = []
-        for _, ta_, tb_, off in sorted(cands):
+        for _, ta_, tb_, centre_off in sorted(cands):
             if ta_ in used_a or tb_ in used_b:
                 continue
             used_a.add(ta_)
             used_b.add(tb_)
-            pairs.append((ta_, tb_, off))
+            pairs.append((ta_, tb_, centre_off))
         # A track with no detection at the cut itself: its clipped ends, a short gap apart, at one offset from the path.
         ends_a = {t: e for t in a.centres_core if t not in used_a and (e := _ends(a, t, path)) is not None}
         ends_b = {t: e for t in b.centres_core if t not in used_b and (e := _ends(b, t, path)) is not None}
@@ -698,9 +698,9 @@ def merge_detections(
             if not sel.size:
                 continue
             ch_c = line.locate(gt.xy[sel, :2])[0]
-            order = np.argsort(ch_c, kind="stable")
+            along = np.argsort(ch_c, kind="stable")
             take = []
-            for k in order:
+            for k in along:
                 if ch_c[k] < last + 0.5 * gauge_step_m - 1e-6 or (lead[sel[k]] and last == -math.inf):
                     continue
                 take.append(int(k))
@@ -710,18 +710,18 @@ def merge_detections(
         if not parts:
             continue
         gtab = GaugeTable(*(np.concatenate([getattr(x, f) for x in parts]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
-        ch = np.concatenate(chs)
-        idx = np.argsort(ch, kind="stable")
+        gauge_ch = np.concatenate(chs)
+        idx = np.argsort(gauge_ch, kind="stable")
         gtab = gtab.take(idx)
-        gch = ch[idx]
+        gch = gauge_ch[idx]
         gtab.xy = line.at(gch)
         gtab.chainage_m = gch
         gtab.track_id = np.full(len(idx), g, np.int64)
         status = np.asarray(gtab.status).astype(str)
         gtab.status = status.astype(object)
         out.gauge = _concat_gauge(out.gauge, gtab)
-        for d in tc.defect_stretches_along(line.xy, gch, np.asarray(gtab.deviation_mm, float), status, gauge_step_m):
-            out.defects.append(DefectLine(d.line, g, d.from_m, d.to_m, d.max_deviation_mm, d.status))
+        for defect in tc.defect_stretches_along(line.xy, gch, np.asarray(gtab.deviation_mm, float), status, gauge_step_m):
+            out.defects.append(DefectLine(defect.line, g, defect.from_m, defect.to_m, defect.max_deviation_mm, defect.status))
     return MergeResult(out, seams, warnings, members)
 
 

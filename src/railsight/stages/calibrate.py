@@ -125,7 +125,8 @@ def _read_gray(path: Path) -> NDArray[np.uint8] | None:
         return None
     if data.size == 0:
         return None
-    return cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+    gray = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+    return None if gray is None else np.asarray(gray, dtype=np.uint8)
 
 
 def _list_names(names: Sequence[str], limit: int = 6) -> str:
@@ -290,7 +291,8 @@ def calibrate_files(
     if preview is not None:
         # The best view makes the clearest preview.
         best = used[int(np.argmin(fit.per_view_rms_px))]
-        colour = cv2.imdecode(np.fromfile(str(paths[best]), dtype=np.uint8), cv2.IMREAD_COLOR)
+        # It decoded as grey above, so it decodes: np.asarray only narrows OpenCV's MatLike | None.
+        colour = np.asarray(cv2.imdecode(np.fromfile(str(paths[best]), dtype=np.uint8), cv2.IMREAD_COLOR), dtype=np.uint8)
         undistorted = cal.undistort_image(colour, cal.undistortion_maps(fit.camera))
         ok, png = cv2.imencode(".png", undistorted)
         if not ok:  # pragma: no cover - OpenCV always encodes uint8 BGR

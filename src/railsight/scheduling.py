@@ -102,7 +102,9 @@ class Scheduler:
         return self.address or self.kind
 
 
-_CURRENT: contextvars.ContextVar[Scheduler] = contextvars.ContextVar("railsight_scheduler", default=Scheduler("local"))
+#: The scheduler of a run that sets none (frozen: one instance can be every context's default).
+_LOCAL = Scheduler("local")
+_CURRENT: contextvars.ContextVar[Scheduler] = contextvars.ContextVar("railsight_scheduler", default=_LOCAL)
 
 
 def current_scheduler() -> Scheduler:

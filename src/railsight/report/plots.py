@@ -49,7 +49,7 @@ def stage_times_plot(names: Sequence[str], seconds: Sequence[float], width_px: i
     y = np.arange(len(names))
     ax.barh(y, seconds, color="tab:blue")
     for yi, s in zip(y, seconds, strict=True):
-        ax.text(s, yi, f"  {s:.1f} s ({100 * s / total:.0f} %)", va="center", fontsize=8)
+        ax.text(s, float(yi), f"  {s:.1f} s ({100 * s / total:.0f} %)", va="center", fontsize=8)
     ax.set_yticks(y, names)
     ax.invert_yaxis()
     ax.set_xlabel("seconds")

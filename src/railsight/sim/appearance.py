@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,10 +31,50 @@ from numpy.typing import NDArray
 from railsight.errors import ParameterError
 
 if TYPE_CHECKING:
-    from railsight.sim.ortho import _Painter
+    from railsight.sim.alignment import LocalFrame
+    from railsight.sim.world import Mast, World
 
 F32 = np.float32
 RGB = tuple[float, float, float]
+
+
+class OrthoWindow(Protocol):
+    """What :func:`paint_block` reads of the window it paints (a :class:`railsight.sim.ortho.OrthoSpec`)."""
+
+    @property
+    def s_from_m(self) -> float: ...
+    @property
+    def s_to_m(self) -> float: ...
+    @property
+    def gsd_m(self) -> float: ...
+    @property
+    def blur_px(self) -> float: ...
+    @property
+    def appearance(self) -> OrthoAppearance | None: ...
+
+
+class OrthoPainter(Protocol):
+    """What :func:`paint_block` reads of the ortho's painter (``railsight.sim.ortho._Painter``).
+
+    A protocol, so that this module needs no import of :mod:`railsight.sim.ortho`, which imports it.
+    """
+
+    @property
+    def world(self) -> World: ...
+    @property
+    def spec(self) -> OrthoWindow: ...
+    @property
+    def transform(self) -> Any: ...  # rasterio's Affine (untyped)
+    @property
+    def frame(self) -> LocalFrame: ...
+    @property
+    def lo(self) -> float: ...
+    @property
+    def hi(self) -> float: ...
+    @property
+    def detail(self) -> Sequence[NDArray[np.uint8]]: ...
+    @property
+    def masts(self) -> Sequence[Mast]: ...
 
 #: The categorical draws and their options (the scene matrix covers each at least once).
 OPTIONS: dict[str, tuple[str, ...]] = {
@@ -339,7 +379,7 @@ def _frames(app: OrthoAppearance, s_from: float, s_to: float) -> tuple[NDArray[n
     return centres, radius, gains
 
 
-def paint_block(p: _Painter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+def paint_block(p: OrthoPainter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Paint rows ``r0 .. r0 + nr``, columns ``c0 .. c1`` of the ortho with ``p.spec.appearance``.
 
     Returns float32 RGB (0-255 scale) and the validity mask (window, and no-data bands).
@@ -474,8 +514,8 @@ def paint_block(p: _Painter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArra
                 plate = np.minimum(0.08 - np.abs(qi), 0.17 - np.abs(r))
                 sub = blend(sub, colour(steel, F32(0.8) + F32(0.4) * fi), cov(plate, i))
             else:
-                for side in (-1.0, 1.0):
-                    clip = np.minimum(0.03 - np.abs(qi), 0.035 - np.abs(r - side * (0.5 * app.foot_width_m + 0.02)))
+                for clip_side in (-1.0, 1.0):
+                    clip = np.minimum(0.03 - np.abs(qi), 0.035 - np.abs(r - clip_side * (0.5 * app.foot_width_m + 0.02)))
                     sub = blend(sub, colour(steel, F32(0.8) + F32(0.5) * fi), cov(clip, i))
         img[i] = sub
 
@@ -494,7 +534,7 @@ def paint_block(p: _Painter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArra
     lat_all = -de * np.sin(th) + dn * np.cos(th)  # the head's shadow shift towards +d (left)
     reach = max(0.5 * app.foot_width_m, hw + float(np.abs(lat_all).max(initial=0.0)), hw + app.nodata_band_m) + 2 * g
     offsets = [(tr, side, world.rail_offset(tr, side, s)) for tr in range(len(world.track_offsets)) for side in ("left", "right")]
-    for _, side, off in offsets:
+    for _, _, off in offsets:
         i = np.flatnonzero(np.abs(d - off) < reach)
         if i.size == 0:
             continue
@@ -549,11 +589,11 @@ def paint_block(p: _Painter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArra
         d32 = d.astype(F32)
         best = np.full(s.shape, np.inf, F32)
         j = np.zeros(s.shape, np.intp)
-        for m, (cs, cd) in enumerate(centres):  # the nearest frame centre (a Voronoi mosaic), in float32 (speed)
+        for frame_i, (cs, cd) in enumerate(centres):  # the nearest frame centre (a Voronoi mosaic), in float32 (speed)
             r2 = np.square(s32 - F32(cs - sp.s_from_m)) + np.square(d32 - F32(cd))
             closer = r2 < best
             best[closer] = r2[closer]
-            j[closer] = m
+            j[closer] = frame_i
         r = np.sqrt(best) / radius[j].astype(F32)
         img = img * (F32(1.0) - F32(app.vignetting) * np.square(r).astype(F32))[..., None] * gains[j].astype(F32)
 
@@ -568,7 +608,7 @@ def paint_block(p: _Painter, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArra
 
 
 def _train_shadow(
-    app: OrthoAppearance, p: _Painter, s: NDArray[np.float64], d: NDArray[np.float64], th: NDArray[np.float64], aa: NDArray[np.float32]
+    app: OrthoAppearance, p: OrthoPainter, s: NDArray[np.float32], d: NDArray[np.float32], th: NDArray[np.float32], aa: NDArray[np.float32]
 ) -> NDArray[np.float32]:
     """Shadow cover (0-1) of a 3 m wide, 4 m high train standing just beside the window, on the side the sun lights."""
     sp = p.spec

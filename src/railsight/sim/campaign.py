@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -161,7 +161,7 @@ def video_start_utc(spec: CampaignSpec) -> tuple[float, float]:
     The pipeline is not told either: it must find the offset from the data.
     """
     rng = np.random.default_rng([spec.seed, 101])
-    day = datetime(2026, 3, 14, 8, 0, 0, tzinfo=timezone.utc).timestamp()
+    day = datetime(2026, 3, 14, 8, 0, 0, tzinfo=UTC).timestamp()
     start = day + float(rng.uniform(0, 3600)) + float(rng.uniform(0, 1))
     camera_clock_error = float(rng.uniform(-3.0, 3.0))
     if spec.creation_time == "present":
@@ -272,7 +272,7 @@ def _write_video(
             yield frame
 
     created = (
-        None if spec.creation_time == "absent" else datetime.fromtimestamp(math.floor(camera_clock_utc0), tz=timezone.utc)
+        None if spec.creation_time == "absent" else datetime.fromtimestamp(math.floor(camera_clock_utc0), tz=UTC)
     )
     write_video(tmp / "video.mp4", frames(), fps=spec.fps, creation_time=created)
 
@@ -413,7 +413,7 @@ def _write_truth(
         "crs": spec.crs,
         "spec": asdict(spec),
         "video_start_utc": utc0,
-        "video_start_iso": datetime.fromtimestamp(utc0, tz=timezone.utc).isoformat(),
+        "video_start_iso": datetime.fromtimestamp(utc0, tz=UTC).isoformat(),
         "clock_offset_s": utc0,
         "camera_clock_error_s": clock_error,
         "creation_time": spec.creation_time,

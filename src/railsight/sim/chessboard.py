@@ -358,14 +358,14 @@ def render_view(
                 # Bilinear interpolation of the (smooth) undistortion map between pixel centres.
                 x = (1 - fy) * ((1 - fx) * gx[r0, c0] + fx * gx[r0, c0 + 1]) + fy * ((1 - fx) * gx[r0 + 1, c0] + fx * gx[r0 + 1, c0 + 1])
                 y = (1 - fy) * ((1 - fx) * gy[r0, c0] + fx * gy[r0, c0 + 1]) + fy * ((1 - fx) * gy[r0 + 1, c0] + fx * gy[r0 + 1, c0 + 1])
-                acc += shade(x, y, bge)[0]
+                acc += shade(np.asarray(x, dtype=np.float32), np.asarray(y, dtype=np.float32), bge)[0]  # float32 already: no copy
         img[vi, ui] = acc / np.float32(supersample * supersample)
     # Mild vignetting: real wide lenses darken towards the corners.
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
     r2 = ((uu - model.cx) / model.fx) ** 2 + ((vv - model.cy) / model.fy) ** 2
     img *= 1.0 - 0.25 * r2
     if blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma_px), dtype=np.float32)
     if noise_sigma > 0:
         img += rng.standard_normal(img.shape).astype(np.float32) * np.float32(noise_sigma)
     # Outside the valid field stays exactly black (no sensor noise): it is not part of the image.

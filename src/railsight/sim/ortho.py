@@ -232,12 +232,12 @@ class _Painter:
         if pad:
             import cv2
 
-            rgb = cv2.GaussianBlur(rgb, (0, 0), sp.blur_px)[pad:-pad]
+            rgb = np.asarray(cv2.GaussianBlur(rgb, (0, 0), sp.blur_px), dtype=F32)[pad:-pad]  # float32 kept: no copy
             valid = valid[pad:-pad]
         elif sp.blur_px > 0:
             import cv2
 
-            rgb = cv2.GaussianBlur(rgb, (0, 0), sp.blur_px)
+            rgb = np.asarray(cv2.GaussianBlur(rgb, (0, 0), sp.blur_px), dtype=F32)
         if sp.noise_dn > 0:
             rng = np.random.default_rng([sp.seed, 5, row0])
             rgb = rgb + rng.normal(0.0, sp.noise_dn, rgb.shape).astype(F32)
@@ -247,7 +247,7 @@ class _Painter:
             # JPEG's 8x8 blocks, as a JPEG-compressed mosaic (or its JPEG source frames) has them.
             bgr = np.ascontiguousarray(np.clip(rgb + 0.5, 0, 255).astype(np.uint8)[..., ::-1])
             _, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(sp.appearance.jpeg_quality)])
-            rgb = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]).astype(F32)
+            rgb = np.ascontiguousarray(np.asarray(cv2.imdecode(buf, cv2.IMREAD_COLOR), dtype=np.uint8)[..., ::-1]).astype(F32)
         return c0, c1, rgb, valid
 
     def _paint(self, r0: int, nr: int, c0: int, c1: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Literal
+from typing import Literal, TypeVar
 
 from railsight.errors import ParameterError
 
 GnssNoise = Literal["rtk", "float", "standalone"]
 SpeedProfile = Literal["cruise", "accelerate", "stop"]
 CreationTime = Literal["off", "present", "absent"]
+_T = TypeVar("_T")  # an option drawn by a preset
 #: ArUco dictionaries a drawn campaign picks its targets from.
 TARGET_DICTIONARIES = ("DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_4X4_100", "DICT_APRILTAG_36h11")
 
@@ -298,7 +299,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
         raise ParameterError(f"--preset: unknown preset {base!r}", hint=f"presets: {', '.join(PRESETS)}")
     rng = np.random.default_rng([int(seed), 1515])
 
-    def pick(options: tuple, p: tuple[float, ...]) -> object:
+    def pick(options: tuple[_T, ...], p: tuple[float, ...]) -> _T:
         return options[int(rng.choice(len(options), p=np.asarray(p) / sum(p)))]
 
     profile = pick(("constant", "cruise", "accelerate", "stop"), (0.3, 0.3, 0.2, 0.2))

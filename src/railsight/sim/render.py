@@ -255,9 +255,9 @@ class Renderer:
         self.pixang = np.sqrt(
             np.linalg.norm(self.ray_du, axis=0) * np.linalg.norm(self.ray_dv, axis=0)
         ).astype(F32)
-        self.index_image = np.full(h * w, -1, np.int32)
-        self.index_image[self.pix] = np.arange(len(self.pix), dtype=np.int32)
-        self.index_image = self.index_image.reshape(h, w)
+        index_flat = np.full(h * w, -1, np.int32)
+        index_flat[self.pix] = np.arange(len(self.pix), dtype=np.int32)
+        self.index_image = index_flat.reshape(h, w)
         # Vignette: cos⁴-like darkening with a soft roll-off just inside the field stop.
         rr = np.clip(rd / self.field_stop_radius, 0.0, 1.0)
         soft = np.clip((1.0 - rr) / 0.012, 0.0, 1.0)
@@ -289,7 +289,7 @@ class Renderer:
             img = cv2.aruco.generateImageMarker(self._dic, marker_id, n, borderBits=1)
             plate = np.full((n + 2 * self._tpm, n + 2 * self._tpm), 255, np.uint8)
             plate[self._tpm : self._tpm + n, self._tpm : self._tpm + n] = img
-            lv = [plate.astype(F32) / 255.0]
+            lv: list[NDArray] = [plate.astype(F32) / 255.0]
             while min(lv[-1].shape) > 8:
                 lv.append(cv2.pyrDown(lv[-1], borderType=cv2.BORDER_REPLICATE))
             self._marker_cache[marker_id] = lv
@@ -650,7 +650,7 @@ class Renderer:
         return tau, mats
 
     # ------------------------------------------------------------------ public
-    def render(self, center: Sequence[float], rotation: NDArray, *, frame_index: int = 0,
+    def render(self, center: Sequence[float] | NDArray[np.float64], rotation: NDArray, *, frame_index: int = 0,
                pose_fn: Callable[[float], tuple[NDArray, NDArray]] | None = None, time_s: float = 0.0,
                noise: bool = True, blur: bool = True) -> NDArray:
         """Render one frame.
@@ -713,9 +713,9 @@ class Renderer:
 
         colour, tbest, mat = self._shade(D, self.pixang, ctx, cand_main)
         # Antialias silhouettes of rails, targets and masts.
-        cls_img = np.zeros(h * w, np.uint8)
-        cls_img[self.pix] = _CLASS_OF[mat]
-        cls_img = cls_img.reshape(h, w)
+        cls_flat = np.zeros(h * w, np.uint8)
+        cls_flat[self.pix] = _CLASS_OF[mat]
+        cls_img = cls_flat.reshape(h, w)
         ns = self.settings.aa_samples
         if ns > 1:
             e = np.zeros((h, w), bool)
@@ -746,9 +746,9 @@ class Renderer:
                 cs, ts, _ = self._shade(Ds, pa, ctx, cand_sub)
                 cs = cs.reshape(-1, ns, 3).mean(axis=1)
                 colour[ep] = cs
-        self._last_mat = np.zeros(h * w, np.uint8)
-        self._last_mat[self.pix] = mat
-        self._last_mat = self._last_mat.reshape(h, w)
+        mat_flat = np.zeros(h * w, np.uint8)
+        mat_flat[self.pix] = mat
+        self._last_mat = mat_flat.reshape(h, w)
         buf = self._buf
         buf[:] = 0
         buf[self.pix] = colour
@@ -795,8 +795,9 @@ class Renderer:
         src = cv2.convertScaleAbs(img)
         acc = np.zeros((h - v0, w, 3), np.uint16)
         for a in np.linspace(-0.5, 0.5, ns):
-            m1, m2 = cv2.convertMaps(grid + F32(a) * full, None, cv2.CV_16SC2)
-            acc += cv2.remap(src, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            # OpenCV takes None for "no second map" (the maps are one (h, w, 2) array); its stubs do not.
+            m1, m2 = cv2.convertMaps(grid + F32(a) * full, None, cv2.CV_16SC2)  # type: ignore[call-overload]
+            acc += np.asarray(cv2.remap(src, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), dtype=np.uint8)
         out = img.copy()
         out[v0:] = acc.astype(F32) * F32(1.0 / ns)
         return out

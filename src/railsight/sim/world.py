@@ -367,7 +367,7 @@ class World:
         if not step_m > 0:
             raise ParameterError(f"step_m={step_m} must be positive")
         n = int(math.floor(self.alignment.length_m / step_m)) + 1
-        return step_m * np.arange(n)
+        return step_m * np.arange(n, dtype=np.float64)
 
     def rail_lines(self, step_m: float = 0.5) -> dict[tuple[int, str], FloatArray]:
         """Truth rail-head centre lines (top of head), ``{(track, side): (N, 3) e, n, h}``."""

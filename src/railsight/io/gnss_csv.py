@@ -185,8 +185,8 @@ def read_gnss_csv(
         raise FormatError(f"no usable fix in GNSS CSV {p} ({stats.lines} rows, {stats.dropped_quality} below quality)")
     arr = np.array(rows, dtype=np.float64)
     lat, lon, height = arr[:, 1], arr[:, 2], arr[:, 3]
-    if projected:
-        tr = wgs84_transformer(crs, inverse=False)  # type: ignore[arg-type]
+    if projected and crs is not None:  # crs is never None here (checked above); the test says so to mypy
+        tr = wgs84_transformer(crs, inverse=False)
         # A missing height must not poison the horizontal conversion: convert at 0 and restore NaN.
         h_in = np.where(np.isfinite(height), height, 0.0)
         lon, lat, h_out = (np.asarray(v, float) for v in tr.transform(arr[:, 2], arr[:, 1], h_in))

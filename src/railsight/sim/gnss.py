@@ -125,7 +125,7 @@ def truth_function(t: ArrayLike, e: ArrayLike, n: ArrayLike, h: ArrayLike) -> Tr
 
     def f(times: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         times = np.asarray(times, float)
-        return tuple(np.interp(times, t, c) for c in cols)  # type: ignore[return-value]
+        return tuple(np.interp(times, t, c) for c in cols)
 
     return f
 

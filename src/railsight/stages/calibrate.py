@@ -224,7 +224,8 @@ def calibrate_files(
     # (OpenCV 5.1) now and then returns a mis-linked grid (3 runs in 16 on the
     # webcam photos), which sent the fisheye fit to fx = -44529 in CI.
     corners = [detect(img) for img in images]
-    found_idx = [i for i, c in enumerate(corners) if c is not None]
+    found_corners = {i: c for i, c in enumerate(corners) if c is not None}
+    found_idx = list(found_corners)
     not_found = [names[i] for i, c in enumerate(corners) if c is None]
     if not found_idx:
         raise ProcessingError(
@@ -239,7 +240,7 @@ def calibrate_files(
         )
 
     obj = cal.board_points(cols, rows, square_mm)
-    img_pts = [corners[i].points for i in found_idx]  # type: ignore[union-attr]
+    img_pts = [found_corners[i].points for i in found_idx]
     robust = cal.calibrate_robust(
         [obj] * len(img_pts), img_pts, (width, height), model=model, min_views=min_views, factor=outlier_factor  # type: ignore[arg-type]
     )
@@ -249,7 +250,7 @@ def calibrate_files(
     for d in robust.dropped:
         dropped[names[found_idx[d.index]]] = d.reason
 
-    cover = cal.coverage([corners[i].points for i in used], fit.camera)  # type: ignore[union-attr]
+    cover = cal.coverage([found_corners[i].points for i in used], fit.camera)
     vf = cal.field_of(fit.camera)
     share = cal.valid_frame_share(fit.camera)
     warnings = [f"dropped {n}: {r}" for n, r in dropped.items()]

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Literal
+from typing import Literal, TypeVar
 
 from railsight.errors import ParameterError
 
 GnssNoise = Literal["rtk", "float", "standalone"]
 SpeedProfile = Literal["cruise", "accelerate", "stop"]
 CreationTime = Literal["off", "present", "absent"]
+_T = TypeVar("_T")  # an option drawn by a preset
 #: ArUco dictionaries a drawn campaign picks its targets from.
 TARGET_DICTIONARIES = ("DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_4X4_100", "DICT_APRILTAG_36h11")
 
@@ -298,7 +299,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
         raise ParameterError(f"--preset: unknown preset {base!r}", hint=f"presets: {', '.join(PRESETS)}")
     rng = np.random.default_rng([int(seed), 1515])
 
-    def pick(options: tuple, p: tuple[float, ...]) -> object:
+    def pick(options: tuple[_T, ...], p: tuple[float, ...]) -> _T:
         return options[int(rng.choice(len(options), p=np.asarray(p) / sum(p)))]
 
     profile = pick(("constant", "cruise", "accelerate", "stop"), (0.3, 0.3, 0.2, 0.2))
@@ -315,7 +316,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
     )
     rate = float(pick((1.0, 2.0, 5.0, 10.0), (0.15, 0.2, 0.35, 0.3)))
     radius = 0.0 if rng.random() < 0.4 else float(rng.uniform(200.0, 800.0))
-    noise = pick(("rtk", "float"), (0.75, 0.25))
+    noise: GnssNoise = pick(("rtk", "float"), (0.75, 0.25))
     n_targets_span = spec.length_m / spec.gcp_spacing_m
     spacing = float(spec.length_m / max(3.0, n_targets_span * rng.uniform(0.8, 1.2)))
     drawn = replace(
@@ -335,8 +336,8 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
         lever_arm_m=tuple(round(v, 3) for v in lever),  # type: ignore[arg-type]
         lever_arm_measured=bool(rng.random() < 0.6),
         gnss_rate_hz=rate,
-        gnss_noise=noise,  # type: ignore[arg-type]
-        creation_time=pick(("off", "present", "absent"), (0.35, 0.3, 0.35)),  # type: ignore[arg-type]
+        gnss_noise=noise,
+        creation_time=pick(("off", "present", "absent"), (0.35, 0.3, 0.35)),
         target_dictionary=str(rng.choice(TARGET_DICTIONARIES)),
         target_size_m=round(float(rng.uniform(0.4, 0.8)), 3),
         gcp_spacing_m=round(max(5.0, spacing), 2),

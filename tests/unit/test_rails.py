@@ -12,6 +12,7 @@ from railsight.config import DetectSettings, settings_from_mapping
 from railsight.core import rails as rc
 from railsight.core import track as tc
 from railsight.errors import ConfigError
+from railsight.stages.detect import track_params
 
 GSD = 0.01
 T_PX = 7.2  # 72 mm head at 1 cm
@@ -60,7 +61,7 @@ def test_rail_pair_at_known_angle_gives_known_rho_theta(angle_deg: float) -> Non
     rhos = [centre - 0.5 * gauge_px * 0.5, centre + 0.5 * gauge_px * 0.5]  # two rails 75 px apart (half gauge: fits)
     img = band_image((400, 400), theta, rhos, T_PX)
     edges, dil, grad = chain_inputs(img, st)
-    segs = rc.window_segments(dil, edges, grad, GSD, st)
+    segs = rc.window_segments(dil, edges, grad, GSD, track_params(st).hough)
     assert len(segs) == 2
     for seg in segs:
         dth = abs((seg.theta - theta + math.pi / 2) % math.pi - math.pi / 2)
@@ -97,7 +98,7 @@ def test_thickness_constraint_accepts_a_head_and_rejects_a_single_thick_edge() -
             for r, th in lines
         ]
         results[name] = sides
-        segs = rc.window_segments(dil, edges, grad, GSD, st)
+        segs = rc.window_segments(dil, edges, grad, GSD, track_params(st).hough)
         if name == "head":
             assert len(segs) == 1 and abs(abs(segs[0].rho) - 200.0) <= 1.0
         else:
@@ -117,7 +118,7 @@ def test_subpixel_running_edges() -> None:
     p0 = rho * np.array([math.cos(theta), math.sin(theta)])
     # A rough prediction 2 px off the true centre line.
     guess = np.array([p0 - 140 * d, p0 + 140 * d]) + 2.0 * np.array([math.cos(theta), math.sin(theta)])
-    piece = tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, st)
+    piece = tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st).profile)
     assert piece is not None and len(piece) >= 10  # a station every 25 px
     centre = rc.normal_distance(rho, theta, piece.centre[:, 0], piece.centre[:, 1])
     assert np.abs(centre).max() <= 0.05  # px: half a millimetre at 1 cm
@@ -170,9 +171,9 @@ def test_pairing_by_gauge_and_sides() -> None:
 
     half = 0.5 * (1.435 + 0.072)
     pieces = [rail(half), rail(-half), rail(-half - 0.6), rail(4.5 + half)]  # a track, a distractor, a lone rail
-    pairs = tc.pair_rails(pieces, st)
+    pairs = tc.pair_rails(pieces, track_params(st).pair)
     assert pairs == [(0, 1)]
-    trk = tc.track_geometry(pieces[0], pieces[1], st)
+    trk = tc.track_geometry(pieces[0], pieces[1], track_params(st).gauge)
     assert trk is not None
     assert np.allclose(trk.gauge_mm, 1435.0, atol=1e-6)
     assert trk.left.centre[0, 1] > 0 > trk.right.centre[0, 1]  # east-going (bearing 90°): left is north

@@ -14,6 +14,7 @@ import pytest
 from railsight.config import DetectSettings
 from railsight.core import rails as rc
 from railsight.core import track as tc
+from railsight.stages.detect import track_params
 
 GSD = 0.01
 T_PX = 7.2  # 72 mm head at 1 cm
@@ -62,7 +63,7 @@ def test_thickness_constraint_holds_for_dark_and_bright_heads(polarity: int) -> 
     assert any(sides(0)), "either polarity accepts the head"
     assert any(sides(polarity)), "its own polarity accepts it"
     assert not any(sides(-polarity)), "the other polarity alone rejects it"
-    segs = rc.window_segments(dil, edges, grad, GSD, st)
+    segs = rc.window_segments(dil, edges, grad, GSD, track_params(st).hough)
     assert len(segs) == 1 and abs(abs(segs[0].rho) - 190.0) <= 1.0
 
 
@@ -70,7 +71,7 @@ def test_a_wide_dark_band_is_not_a_head() -> None:
     st = DetectSettings()
     img = bands((300, 300), math.radians(35.0), [([190.0], 3 * T_PX, 60.0)], 170.0)
     edges, dil, grad = edge_inputs(img, st)
-    assert rc.window_segments(dil, edges, grad, GSD, st) == []
+    assert rc.window_segments(dil, edges, grad, GSD, track_params(st).hough) == []
 
 
 @pytest.mark.parametrize("look", ["dark-head", "bright-head-dark-foot"])
@@ -86,7 +87,7 @@ def test_subpixel_edges_of_a_dark_head_and_of_a_head_on_its_foot(look: str) -> N
     d = np.array([-math.sin(theta), math.cos(theta)])
     p0 = rho * np.array([math.cos(theta), math.sin(theta)])
     guess = np.array([p0 - 140 * d, p0 + 140 * d]) + 2.0 * np.array([math.cos(theta), math.sin(theta)])
-    piece = tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, st)
+    piece = tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st).profile)
     assert piece is not None and len(piece) >= 10
     centre = rc.normal_distance(rho, theta, piece.centre[:, 0], piece.centre[:, 1])
     assert np.abs(centre).max() <= 0.05
@@ -94,7 +95,7 @@ def test_subpixel_edges_of_a_dark_head_and_of_a_head_on_its_foot(look: str) -> N
     assert np.allclose(width, T_PX, atol=0.15)
     # A head fixed to the wrong polarity is not measured.
     wrong = "bright" if look == "dark-head" else "dark"
-    assert tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, st.model_copy(update={"head_polarity": wrong})) is None
+    assert tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st.model_copy(update={"head_polarity": wrong})).profile) is None
 
 
 def _track_image(head: float, bg: float, foot: float | None, gsd: float = 0.02, size: int = 400) -> np.ndarray:
@@ -120,7 +121,7 @@ def _track_image(head: float, bg: float, foot: float | None, gsd: float = 0.02, 
 def test_bootstrap_finds_the_heads_whatever_their_look(head: float, bg: float, foot: float | None, want: int) -> None:
     st = DetectSettings()
     rgb = _track_image(head, bg, foot)
-    labels, pairs, pol = rc.bootstrap_labels(rgb, np.ones(rgb.shape[:2], bool), 0.02, st)
+    labels, pairs, pol = rc.bootstrap_labels(rgb, np.ones(rgb.shape[:2], bool), 0.02, track_params(st).bootstrap)
     assert pairs >= 2 and pol == want
     # The track labels lie on the heads (not on the foot's strips beside them).
     grey = rgb[..., 0].astype(float)

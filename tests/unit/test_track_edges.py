@@ -22,6 +22,7 @@ import pytest
 from railsight.config import DetectSettings
 from railsight.core import rails as rc
 from railsight.core import track as tc
+from railsight.stages.detect import track_params
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_rails_polarity import bands  # noqa: E402
@@ -59,7 +60,7 @@ def test_head_width_and_centre_with_a_dark_line_beside_the_edges(head_mm: float,
     d = np.array([-math.sin(theta), math.cos(theta)])
     p0 = rho * np.array([math.cos(theta), math.sin(theta)])
     guess = np.array([p0 - 120 * d, p0 + 120 * d]) + 1.5 * np.array([math.cos(theta), math.sin(theta)])
-    piece = tc.refine_rail((img + noise).astype(np.float32), np.ones(img.shape, bool), guess, GSD, st)
+    piece = tc.refine_rail((img + noise).astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st).profile)
     assert piece is not None and len(piece) >= 10
     width = np.hypot(*(piece.left - piece.right).T)
     centre = rc.normal_distance(rho, theta, piece.centre[:, 0], piece.centre[:, 1])
@@ -83,7 +84,7 @@ def test_gauge_every_metre_where_one_rail_lost_its_stations(which: str) -> None:
     hole = (x > 9.8) & (x < 11.2)  # 1.2 m without stations: four of them
     left = rail(np.full_like(x, half), ~hole if which == "left" else np.ones_like(hole))
     right = rail(-half - widen, ~hole if which == "right" else np.ones_like(hole))
-    trk = tc.track_geometry(left, right, st)
+    trk = tc.track_geometry(left, right, track_params(st).gauge)
     assert trk is not None
     # every metre of the 20 m track
     assert np.allclose(np.diff(trk.chainage_m), 1.0, atol=0.02) and trk.chainage_m[-1] >= 19.0, trk.chainage_m

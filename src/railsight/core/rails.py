@@ -5,7 +5,8 @@ grey scale, Canny, morphological dilation, the Hough transform in (ρ, θ), a
 slope constraint and the rail-head thickness constraint through the normal
 distance of eq. 7, and Hough again for the final lines.  Here each step is a
 function on arrays (pixel coordinates, ``x`` right, ``y`` down) so it can be
-tested alone and configured from :class:`railsight.config.DetectSettings`:
+tested alone and configured from the small parameter classes of
+:mod:`railsight.core.track_params`:
 
 * :func:`pixel_features`, :func:`bootstrap_labels`, :func:`rasterize_training`,
   :func:`train_classifier`, :func:`classify` — the scikit-learn pixel
@@ -37,7 +38,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.config import DetectSettings
+from railsight.core.track_params import BootstrapParams, HoughParams
 
 FloatArray = NDArray[np.float64]
 U8 = NDArray[np.uint8]
@@ -227,7 +228,7 @@ def _flanked(inner: list[Segment], outer: list[Segment], near_px: float) -> int:
 
 
 def bootstrap_labels(
-    rgb: U8, valid: NDArray[np.bool_], gsd_m: float, settings: DetectSettings
+    rgb: U8, valid: NDArray[np.bool_], gsd_m: float, settings: BootstrapParams
 ) -> tuple[NDArray[np.int8], int, int]:
     """Training labels from the geometric prior: rails come in parallel pairs at gauge distance.
 
@@ -252,12 +253,12 @@ def bootstrap_labels(
     polarity
         +1: the heads are bright lines, -1: dark lines, 0: none found, or found on a colour channel.
     """
-    t_px = settings.rail_head_width_m / gsd_m
+    t_px = settings.hough.rail_head_width_m / gsd_m
     g = grey(rgb)
     g = np.where(valid, g, np.uint8(int(np.median(g[valid])) if valid.any() else 0))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2)
     inner = valid_interior(valid)
-    gauge_px = (settings.gauge_mm / 1000.0 + settings.rail_head_width_m) / gsd_m
+    gauge_px = (settings.gauge_mm / 1000.0 + settings.hough.rail_head_width_m) / gsd_m
     want = {"auto": (1, -1), "bright": (1,), "dark": (-1,)}[settings.head_polarity]
     found = _bootstrap_lines(g, valid, inner, k, gsd_m, gauge_px, settings, want)
     score = {p: len(ix) for p, (_, ix) in found.items()}
@@ -285,9 +286,9 @@ def bootstrap_labels(
     return _bootstrap_finish(found, valid, t_px)
 
 
-def _separation_score(rgb: U8, labels: NDArray[np.int8], gsd_m: float, settings: DetectSettings) -> float:
+def _separation_score(rgb: U8, labels: NDArray[np.int8], gsd_m: float, settings: BootstrapParams) -> float:
     """Fisher's criterion of labelled heads against what lies beside them, along :func:`head_axis` (0: none)."""
-    hs, bs = head_samples(rgb, labels, gsd_m, settings.rail_head_width_m, 4000, np.random.default_rng(0))
+    hs, bs = head_samples(rgb, labels, gsd_m, settings.hough.rail_head_width_m, 4000, np.random.default_rng(0))
     axis = head_axis(hs, bs)
     if axis is None:
         return 0.0
@@ -312,7 +313,7 @@ def _grey_polarity(g: U8, labels: NDArray[np.int8], t_px: float) -> int:
 
 def _bootstrap_lines(
     g: U8, valid: NDArray[np.bool_], inner: NDArray[np.bool_], k: NDArray[np.uint8], gsd_m: float, gauge_px: float,
-    settings: DetectSettings, polarities: tuple[int, ...],
+    settings: BootstrapParams, polarities: tuple[int, ...],
 ) -> dict[int, tuple[list[Segment], list[int]]]:
     """The bootstrap's chain on one channel: per polarity, the segments of thin lines and the indices of those paired at gauge."""
     found: dict[int, tuple[list[Segment], list[int]]] = {}
@@ -320,13 +321,13 @@ def _bootstrap_lines(
         # Thin lines of this polarity only: rails stand out, sleepers and fields (wider) do not.
         hat = cv2.morphologyEx(g, cv2.MORPH_TOPHAT if pol > 0 else cv2.MORPH_BLACKHAT, k)
         hat = cv2.normalize(hat, None, 0, 255, cv2.NORM_MINMAX) if hat.max() > 0 else hat
-        edges, dil = edge_image(hat, 60, 150, settings.dilate_px, settings.dilate_iterations)
+        edges, dil = edge_image(hat, 60, 150, settings.hough.dilate_px, settings.hough.dilate_iterations)
         edges &= inner
         dil &= inner
         # Overlapping windows here (a one-off on a few blocks): a pair cut by a window border is still seen whole.
         # The hat image is bright on the heads whatever their polarity in the ortho.
         segs = all_window_segments(
-            dil, edges, gradient(hat), gsd_m, settings, settings.window_m, max(0.5, settings.window_overlap), polarity=1
+            dil, edges, gradient(hat), gsd_m, settings.hough, settings.window_m, max(0.5, settings.window_overlap), polarity=1
         )
         segs = [sg for sg in segs if sg.length >= 0.5 * settings.window_m / gsd_m]
         idx = gauge_pairs(segs, gauge_px, max(2.0, settings.pair_tolerance_mm / 1000.0 / gsd_m))
@@ -883,7 +884,7 @@ def window_segments(
     edges: NDArray[np.bool_],
     gradient: tuple[NDArray[np.float32], NDArray[np.float32]],
     gsd_m: float,
-    settings: DetectSettings,
+    settings: HoughParams,
     offset: tuple[int, int] = (0, 0),
     directions: list[float] | None = None,
     oriented: bool = True,
@@ -1032,7 +1033,7 @@ def all_window_segments(
     edges: NDArray[np.bool_],
     gradient: tuple[NDArray[np.float32], NDArray[np.float32]],
     gsd_m: float,
-    settings: DetectSettings,
+    settings: HoughParams,
     window_m: float,
     overlap: float,
     oriented: bool = True,

@@ -26,8 +26,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.config import DetectSettings
 from railsight.core.rails import Segment
+from railsight.core.track_params import (
+    ChainParams,
+    GaugeParams,
+    PairParams,
+    ProfileParams,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -88,26 +93,7 @@ class Track:
 
 
 # --------------------------------------------------------------------------- chaining in a block
-def _union_find(n: int, pairs: list[tuple[int, int]]) -> list[list[int]]:
-    parent = list(range(n))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i, j in pairs:
-        ri, rj = find(i), find(j)
-        if ri != rj:
-            parent[ri] = rj
-    groups: dict[int, list[int]] = {}
-    for i in range(n):
-        groups.setdefault(find(i), []).append(i)
-    return list(groups.values())
-
-
-def chain_segments(segments: list[Segment], gsd_m: float, settings: DetectSettings) -> list[FloatArray]:
+def chain_segments(segments: list[Segment], gsd_m: float, settings: ChainParams) -> list[FloatArray]:
     """Join segments that continue one another into ordered polylines (pixel coordinates).
 
     Two segments belong to one rail when their directions agree within twice
@@ -154,8 +140,14 @@ def chain_segments(segments: list[Segment], gsd_m: float, settings: DetectSettin
             if ok:
                 pairs.append((i, int(j)))
     step = settings.station_step_m / gsd_m
+    from scipy.cluster.hierarchy import DisjointSet
+
+    rails = DisjointSet(range(n))
+    for i, j in pairs:
+        rails.merge(i, j)
     out = []
-    for group in _union_find(n, pairs):
+    # Groups in the order of their lowest segment, each in segment order: the stations' sums stay the same.
+    for group in (sorted(g) for g in rails.subsets()):
         pts = []
         for i in group:
             k = max(2, int(length[i] / step) + 1)
@@ -438,7 +430,7 @@ def refine_rail(
     valid: NDArray[np.bool_],
     polyline: FloatArray,
     gsd_m: float,
-    settings: DetectSettings,
+    settings: ProfileParams,
     polarity: int = 0,
 ) -> RailPiece | None:
     """Measure a rail along a predicted centre polyline (pixel coordinates of ``grey``).
@@ -505,7 +497,7 @@ def refine_rail(
 
 def _extend(
     grey: NDArray[np.float32], vmask: NDArray[np.uint8], piece: RailPiece, gsd_m: float,
-    settings: DetectSettings, t_px: float, step: float, polarity: int = 1,
+    settings: ProfileParams, t_px: float, step: float, polarity: int = 1,
 ) -> RailPiece:
     """Follow the rail beyond both ends, a few stations at a time, while the head is found.
 
@@ -553,7 +545,7 @@ def _extend(
     return piece
 
 
-def straight_piece(segment: Segment, gsd_m: float, settings: DetectSettings) -> RailPiece:
+def straight_piece(segment: Segment, gsd_m: float, settings: ProfileParams) -> RailPiece:
     """A window segment as a rail piece (the plain chain): head edges at ±t/2 of the Hough line."""
     step = settings.station_step_m / gsd_m
     c = resample_polyline(np.array([segment.p0, segment.p1]), step)
@@ -607,7 +599,7 @@ def nearest_on_polyline(line: FloatArray, pts: FloatArray) -> tuple[FloatArray, 
     return best_q, best_d, best_t == 0.5
 
 
-def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiece | None:
+def _try_merge(a: RailPiece, b: RailPiece, settings: ChainParams) -> RailPiece | None:
     """``a`` and ``b`` joined into one rail when they are the same rail (overlapping or continuing), else None.
 
     Only the ends matter: ``b``'s stations before ``a``'s start or beyond its end
@@ -646,7 +638,7 @@ def _try_merge(a: RailPiece, b: RailPiece, settings: DetectSettings) -> RailPiec
     )
 
 
-def link_pieces(pieces: list[RailPiece], settings: DetectSettings) -> list[RailPiece]:
+def link_pieces(pieces: list[RailPiece], settings: ChainParams) -> list[RailPiece]:
     """Chain the pieces of each rail: overlapping ones (the same rail seen twice) and ones whose ends meet.
 
     Ends meet when the gap is at most ``link_gap_m``, the directions agree
@@ -687,7 +679,7 @@ def _separation(a: RailPiece, b: RailPiece) -> tuple[FloatArray, NDArray[np.bool
     return dist, inside
 
 
-def pair_rails(pieces: list[RailPiece], settings: DetectSettings) -> list[tuple[int, int]]:
+def pair_rails(pieces: list[RailPiece], settings: PairParams) -> list[tuple[int, int]]:
     """Pair rails into tracks: parallel, head centres one gauge plus one head width apart (± ``pair_tolerance_mm``).
 
     Greedy by overlap length; each rail belongs to one track.
@@ -741,7 +733,7 @@ def _canonical(a: RailPiece, b: RailPiece) -> tuple[RailPiece, RailPiece]:
     return (b, a) if u[0] * v[1] - u[1] * v[0] > 0 else (a, b)
 
 
-def track_geometry(a: RailPiece, b: RailPiece, settings: DetectSettings) -> Track | None:
+def track_geometry(a: RailPiece, b: RailPiece, settings: GaugeParams) -> Track | None:
     """Centre line and gauge of the track formed by two rails.
 
     The gauge at each station of the left rail's running edge (its right

@@ -46,7 +46,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,15 @@ from railsight.config import DetectSettings, Settings
 from railsight.core import rails as rc
 from railsight.core import seams as sm
 from railsight.core import track as tc
+from railsight.core.track_params import (
+    BootstrapParams,
+    ChainParams,
+    GaugeParams,
+    HoughParams,
+    PairParams,
+    ProfileParams,
+    TrackParams,
+)
 from railsight.errors import InputError, ParameterError, ProjectError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
 from railsight.io.geotiff import OrthoReader
@@ -67,7 +76,7 @@ from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "merge_chunk_detections", "run", "vectors_of", "write_outputs"]
+__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "merge_chunk_detections", "run", "track_params", "vectors_of", "write_outputs"]
 
 _TRACK_CLASSES = {"track", "rail", "rails", "1", "true", "yes"}
 _OTHER_CLASSES = {"non-track", "nontrack", "non_track", "other", "background", "0", "false", "no"}
@@ -88,6 +97,36 @@ class DetectionResult:
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
     classifier: Any = None  # the TrackModel trained (for the debug panel); None when none was trained
+
+
+def track_params(st: DetectSettings) -> TrackParams:
+    """The core's parameters of the chain and the track measures, from the ``detect`` settings (the one place they are built)."""
+    hough = HoughParams(
+        rail_head_width_m=st.rail_head_width_m, hough_votes=st.hough_votes, hough_theta_deg=st.hough_theta_deg,
+        hough_max_lines=st.hough_max_lines, slope_tolerance_deg=st.slope_tolerance_deg, dilate_px=st.dilate_px,
+        dilate_iterations=st.dilate_iterations, thickness_tolerance_px=st.thickness_tolerance_px,
+        partner_ratio=st.partner_ratio, min_segment_m=st.min_segment_m, max_gap_m=st.max_gap_m,
+    )
+    return TrackParams(
+        hough=hough,
+        bootstrap=BootstrapParams(
+            hough=hough, gauge_mm=st.gauge_mm, head_polarity=st.head_polarity, window_m=st.window_m,
+            window_overlap=st.window_overlap, pair_tolerance_mm=st.pair_tolerance_mm,
+        ),
+        chain=ChainParams(
+            link_gap_m=st.link_gap_m, slope_tolerance_deg=st.slope_tolerance_deg, station_step_m=st.station_step_m,
+            min_segment_m=st.min_segment_m,
+        ),
+        profile=ProfileParams(
+            rail_head_width_m=st.rail_head_width_m, station_step_m=st.station_step_m, head_polarity=st.head_polarity,
+            min_contrast=st.min_contrast, extend_m=st.extend_m, max_gap_m=st.max_gap_m, smooth_m=st.smooth_m,
+        ),
+        pair=PairParams(
+            gauge_mm=st.gauge_mm, rail_head_width_m=st.rail_head_width_m, pair_tolerance_mm=st.pair_tolerance_mm,
+            station_step_m=st.station_step_m, min_track_m=st.min_track_m,
+        ),
+        gauge=GaugeParams(gauge_step_m=st.gauge_step_m, station_step_m=st.station_step_m),
+    )
 
 
 # --------------------------------------------------------------------------- training data
@@ -243,7 +282,7 @@ def _chain_images(
 
 
 def _train(
-    reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, factor: int,
+    reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, params: TrackParams, factor: int,
     training: tuple[list[Any], list[int]] | None, progress: Progress, halo: int = 0,
     cache: dict[tuple[int, int, int, int], _Block] | None = None,
 ) -> tuple[TrackModel | None, dict[str, Any]]:
@@ -283,7 +322,7 @@ def _train(
             labels[~valid] = -1
             found = int((labels == 1).sum())
         else:
-            labels, found, pol = rc.bootstrap_labels(rgb, valid, gsd, st)
+            labels, found, pol = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap)
             pairs += found
             if found and pol:  # heads found on a colour channel have no grey polarity
                 polarities.append(pol)
@@ -348,13 +387,14 @@ def _clip_to_core(piece: tc.RailPiece, blk: _Block) -> list[tc.RailPiece]:
     return out
 
 
-def _bright(st: DetectSettings) -> DetectSettings:
-    """The settings for measuring on the heads' colour axis, on which a head is brighter than its surroundings."""
-    return st if st.head_polarity == "bright" else st.model_copy(update={"head_polarity": "bright"})
+def _bright(profile: ProfileParams) -> ProfileParams:
+    """The parameters for measuring on the heads' colour axis, on which a head is brighter than its surroundings."""
+    return profile if profile.head_polarity == "bright" else replace(profile, head_polarity="bright")
 
 
 def _block_pieces(
-    blk: _Block, model: TrackModel, gsd_full: float, factor: int, st: DetectSettings, stats: _BlockStats | None = None,
+    blk: _Block, model: TrackModel, gsd_full: float, factor: int, st: DetectSettings, params: TrackParams,
+    stats: _BlockStats | None = None,
 ) -> list[tc.RailPiece]:
     """Rail pieces (world coordinates) whose stations lie in the block's core."""
     rgb, valid = _downsample(blk.rgb, blk.valid, factor)
@@ -366,9 +406,9 @@ def _block_pieces(
     for k, (edges, dil, grad) in enumerate(_chain_inputs(rgb, valid, model, gsd, st, stats)):
         if st.method == "paper":
             side = max(valid.shape) * gsd
-            found = rc.all_window_segments(dil, edges, grad, gsd, st, side, 0.0, oriented=False, stats=stats.chain)
+            found = rc.all_window_segments(dil, edges, grad, gsd, params.hough, side, 0.0, oriented=False, stats=stats.chain)
         else:
-            found = rc.all_window_segments(dil, edges, grad, gsd, st, st.window_m, st.window_overlap, stats=stats.chain)
+            found = rc.all_window_segments(dil, edges, grad, gsd, params.hough, st.window_m, st.window_overlap, stats=stats.chain)
         # The colour axis adds the rails the plain grey missed, not a second copy of those it found.
         segs += found if k == 0 else rc.not_beside(found, segs, st.rail_head_width_m / gsd)
     # Chain-resolution pixels to full-resolution pixels.
@@ -383,20 +423,20 @@ def _block_pieces(
     pieces: list[tc.RailPiece] = []
     if st.method == "paper" or not st.subpixel:
         if st.method == "paper":
-            pieces = [tc.straight_piece(s, gsd_full, st) for s in segs]
+            pieces = [tc.straight_piece(s, gsd_full, params.profile) for s in segs]
             stats.lines += len(segs)
         else:
-            for line in tc.chain_segments(segs, gsd_full, st):
+            for line in tc.chain_segments(segs, gsd_full, params.chain):
                 stats.lines += 1
-                pieces.append(tc.straight_piece(rc.Segment(tuple(line[0]), tuple(line[-1]), 0, 0.0, 0.0), gsd_full, st))
+                pieces.append(tc.straight_piece(rc.Segment(tuple(line[0]), tuple(line[-1]), 0, 0.0, 0.0), gsd_full, params.profile))
     else:
         # The heads are measured on the plain grey and, when training found one, along the heads' colour
         # axis (where they are brighter than what lies beside them by construction); the image on which a
         # rail measures at more stations is the one its head shows on.
-        greys = [(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), st)]
+        greys = [(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), params.profile)]
         if model.head_axis is not None:
-            greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(st)))
-        for line in tc.chain_segments(segs, gsd_full, st):
+            greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(params.profile)))
+        for line in tc.chain_segments(segs, gsd_full, params.chain):
             stats.lines += 1
             found = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
             if found:
@@ -422,7 +462,7 @@ def _worker_count(st: DetectSettings, blocks: int) -> int:
 
 def _parallel_pieces(
     reader: OrthoReader, cores: list[tuple[int, int, int, int]], halo: int, model: TrackModel, factor: int,
-    st: DetectSettings, workers: int, progress: Progress, stats: _BlockStats,
+    st: DetectSettings, params: TrackParams, workers: int, progress: Progress, stats: _BlockStats,
 ) -> list[tc.RailPiece]:
     """Blocks in worker threads, each with its own reader (GDAL datasets are not shared between threads).
 
@@ -446,7 +486,7 @@ def _parallel_pieces(
                 opened.append(rd)
         blk = _read_block(rd, core, halo, _gap_px(st, rd.info.gsd_m))
         own = _BlockStats()
-        return _block_pieces(blk, model, rd.info.gsd_m, factor, st, own), own
+        return _block_pieces(blk, model, rd.info.gsd_m, factor, st, params, own), own
 
     pieces: list[tc.RailPiece] = []
     try:
@@ -556,13 +596,14 @@ def detect_rails(
         )
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    params = track_params(st)
     factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
     halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / info.gsd_m / factor)) * factor
     block = max(256, (st.block_px // factor) * factor)
     cores = list(reader.blocks(block, halo))
     polys = _training_polygons(training, info.crs) if training is not None else None
     cache: dict[tuple[int, int, int, int], _Block] = {}
-    model, train_info = _train(reader, cores, st, factor, polys, progress, halo, cache)
+    model, train_info = _train(reader, cores, st, params, factor, polys, progress, halo, cache)
     timings["train_s"] = time.perf_counter() - t0
     warnings: list[str] = []
     pieces: list[tc.RailPiece] = []
@@ -580,27 +621,27 @@ def detect_rails(
         t1 = time.perf_counter()
         if st.head_polarity == "auto" and "head_polarity" in train_info:
             # The bootstrap's polarity (found on many rails, the foot's strips told apart) holds for every rail.
-            st = st.model_copy(update={"head_polarity": train_info["head_polarity"]})
+            params = params.with_head_polarity(train_info["head_polarity"])
         workers = _worker_count(st, len(cores))
         if workers > 1:
-            pieces = _parallel_pieces(reader, cores, halo, model, factor, st, workers, progress, bstats)
+            pieces = _parallel_pieces(reader, cores, halo, model, factor, st, params, workers, progress, bstats)
         else:
             for core in cores:
                 blk = cache.pop(core, None) or _read_block(reader, core, halo, _gap_px(st, reader.info.gsd_m))
-                pieces += _block_pieces(blk, model, info.gsd_m, factor, st, bstats)
+                pieces += _block_pieces(blk, model, info.gsd_m, factor, st, params, bstats)
                 progress.advance()
         cache.clear()
         timings["blocks_s"] = time.perf_counter() - t1
         train_info["workers"] = workers
     t2 = time.perf_counter()
     if st.method != "paper":
-        pieces = tc.link_pieces(pieces, st)
-    pairs = tc.pair_rails(pieces, st)
+        pieces = tc.link_pieces(pieces, params.chain)
+    pairs = tc.pair_rails(pieces, params.pair)
     lost_pairs = len(pairs)
     tracks: list[tc.Track] = []
     used: set[int] = set()
     for i, j in pairs:
-        trk = tc.track_geometry(pieces[i], pieces[j], st)
+        trk = tc.track_geometry(pieces[i], pieces[j], params.gauge)
         if trk is not None and trk.chainage_m[-1] - trk.chainage_m[0] >= st.min_track_m - st.gauge_step_m:
             tracks.append(trk)
             used.update((i, j))
@@ -763,12 +804,13 @@ def debug_panel(
     rgb_full, valid_full = reader.read(c0, r0, side, side)
     rgb_full, valid_full = rc.fill_small_gaps(rgb_full, valid_full, _gap_px(st, info.gsd_m))
     rgb, valid = _downsample(rgb_full, valid_full, factor)
-    labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, st)
+    params = track_params(st)
+    labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap)
     trace: list[dict[str, Any]] = []
     if res.classifier is not None:
         im = _chain_images(rgb, valid, res.classifier, gsd, st)
         prob, blur, edges, dil = im["prob"], im["grey"], im["edges"], im["dilated"]
-        rc.window_segments(dil, edges, rc.gradient(blur), gsd, st, oriented=st.method != "paper", trace=trace)
+        rc.window_segments(dil, edges, rc.gradient(blur), gsd, params.hough, oriented=st.method != "paper", trace=trace)
     else:
         prob = blur = np.zeros(valid.shape, np.uint8)
         edges = dil = np.zeros(valid.shape, bool)

@@ -12,7 +12,8 @@
 * :func:`track_geometry` gives the centre line and the gauge (running-edge
   distance, the standard definition) every ``gauge_step_m``;
 * :func:`gauge_status` and :func:`defect_stretches` class each gauge value
-  against the tolerance table for the line speed.
+  against the tolerance table for the line speed;
+* :func:`assemble_tracks` runs the steps from linking to the defects in one go.
 
 Pixel arrays use ``(x, y)`` = (column, row); world arrays ``(e, n)``.
 """
@@ -32,6 +33,7 @@ from railsight.core.track_params import (
     GaugeParams,
     PairParams,
     ProfileParams,
+    TrackParams,
 )
 
 FloatArray = NDArray[np.float64]
@@ -859,3 +861,71 @@ def defect_stretches_along(
             coords = np.vstack([coords, coords])
         out.append(Defect(c0, c1, float(dev[np.argmax(np.abs(dev))]), str(worst), coords[:, :2]))
     return out
+
+
+# --------------------------------------------------------------------------- the whole track step
+@dataclass
+class TrackSet:
+    """The tracks made of one ortho's rail pieces (see :func:`assemble_tracks`).
+
+    Attributes
+    ----------
+    pieces
+        The rail pieces after linking.
+    pairs
+        Number of rail pairs at gauge distance (before the tracks too short were dropped).
+    tracks
+        The tracks, in pairing order.
+    unpaired
+        The pieces in no track.
+    deviation_mm, status, defects
+        Per track: gauge minus nominal at each gauge point, its tolerance class, and the stretches out of tolerance.
+    """
+
+    pieces: list[RailPiece]
+    pairs: int
+    tracks: list[Track]
+    unpaired: list[RailPiece]
+    deviation_mm: list[FloatArray]
+    status: list[NDArray[np.str_]]
+    defects: list[list[Defect]]
+
+
+def assemble_tracks(pieces: list[RailPiece], params: TrackParams, row: list[float], link: bool = True) -> TrackSet:
+    """Rail pieces to tracks, gauge and defects: link (optional), pair by gauge, measure, class.
+
+    Parameters
+    ----------
+    pieces
+        The rail pieces of every block (world coordinates).
+    params
+        The chain's parameters (linking, pairing, gauge step and nominal gauge).
+    row
+        The tolerance row for the line speed (:func:`tolerance_row`).
+    link
+        Chain pieces across blocks first (:func:`link_pieces`); the paper's plain chain does not.
+
+    Returns
+    -------
+    TrackSet
+        Tracks at least ``min_track_m`` long (less one gauge step), with their gauge classed.
+    """
+    if link:
+        pieces = link_pieces(pieces, params.chain)
+    pairs = pair_rails(pieces, params.pair)
+    tracks: list[Track] = []
+    used: set[int] = set()
+    for i, j in pairs:
+        trk = track_geometry(pieces[i], pieces[j], params.gauge)
+        if trk is not None and trk.chainage_m[-1] - trk.chainage_m[0] >= params.pair.min_track_m - params.gauge.gauge_step_m:
+            tracks.append(trk)
+            used.update((i, j))
+    unpaired = [p for k, p in enumerate(pieces) if k not in used]
+    devs, stats, defects = [], [], []
+    for trk in tracks:
+        dev = trk.gauge_mm - params.pair.gauge_mm
+        status = gauge_status(dev, row)
+        devs.append(dev)
+        stats.append(status)
+        defects.append(defect_stretches(trk, dev, status, params.gauge.gauge_step_m))
+    return TrackSet(pieces, len(pairs), tracks, unpaired, devs, stats, defects)

@@ -377,7 +377,7 @@ def _clip_to_core(piece: tc.RailPiece, blk: _Block) -> list[tc.RailPiece]:
     h = blk.halo
     x, y = piece.centre[:, 0], piece.centre[:, 1]
     inside = (x >= h - 0.5) & (x < h + blk.width - 0.5) & (y >= h - 0.5) & (y < h + blk.height - 0.5)
-    out = []
+    out: list[tc.RailPiece] = []
     idx = np.flatnonzero(inside)
     if idx.size == 0:
         return out
@@ -438,10 +438,10 @@ def _block_pieces(
             greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(params.profile)))
         for line in tc.chain_segments(segs, gsd_full, params.chain):
             stats.lines += 1
-            found = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
-            if found:
+            measured = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
+            if measured:
                 # The plain grey's measure unless the colour axis measures the rail markedly longer.
-                pieces.append(max(found, key=lambda p: len(p.centre) * (1.0 if p is found[0] else 0.8)))
+                pieces.append(max(measured, key=lambda p: len(p.centre) * (1.0 if p is measured[0] else 0.8)))
     stats.pieces += len(pieces)
     out = []
     for p in pieces:
@@ -588,91 +588,121 @@ def detect_rails(
     progress = progress or NullProgress()
     st = settings
     info = reader.info
+    _check_gsd(info, st)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    params = track_params(st)
+    layout = _layout(st, info.gsd_m)
+    cores = list(reader.blocks(layout.block, layout.halo))
+    polys = _training_polygons(training, info.crs) if training is not None else None
+    cache: dict[tuple[int, int, int, int], _Block] = {}
+    model, train_info = _train(reader, cores, st, params, layout.factor, polys, progress, layout.halo, cache)
+    timings["train_s"] = time.perf_counter() - t0
+    warnings: list[str] = []
+    pieces: list[tc.RailPiece] = []
+    bstats = _BlockStats()
+    if model is None:
+        warnings.append(f"{info.path.name}: no track found ({_untrained(polys is not None)})")
+    else:
+        t1 = time.perf_counter()
+        pieces = _find_pieces(reader, cores, cache, layout, model, st, params, train_info, progress, bstats)
+        timings["blocks_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    row = tc.tolerance_row(st.tolerances, line_speed_kph)
+    found = tc.assemble_tracks(pieces, params, row, link=st.method != "paper")
+    timings["tracks_s"] = time.perf_counter() - t2
+    timings["total_s"] = time.perf_counter() - t0
+    steps = _step_counts(train_info, bstats, len(found.pieces), found.pairs, found.tracks, info.gsd_m)
+    if model is not None:
+        warnings += _lost_warnings(info.path.name, steps, st, info.gsd_m, layout.factor, found.tracks)
+    n_def = sum(len(d) for d in found.defects)
+    if n_def:
+        warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
+    log.info(
+        "%s: %d track(s), %d unpaired rail piece(s), %d defect stretch(es) in %.1f s",
+        info.path.name, len(found.tracks), len(found.unpaired), n_def, timings["total_s"],
+    )
+    extra = dict(train_info)
+    extra.update({"blocks": len(cores), "chain_factor": layout.factor, "tolerance_row": row, "rail_pieces": len(found.pieces), "steps": steps})
+    return DetectionResult(
+        info.crs, info.gsd_m, found.tracks, found.unpaired, found.deviation_mm, found.status, found.defects, warnings, timings, extra,
+        model,
+    )
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """How the ortho is cut: the chain's resolution factor, the block side and its halo (full-resolution pixels)."""
+
+    factor: int
+    block: int
+    halo: int
+
+
+def _layout(st: DetectSettings, gsd_m: float) -> _Layout:
+    """The paper's chain runs at full resolution on whole blocks; railsight's at ``chain_gsd_m`` with a halo of one window."""
+    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / gsd_m)))
+    halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / gsd_m / factor)) * factor
+    return _Layout(factor, max(256, (st.block_px // factor) * factor), halo)
+
+
+def _check_gsd(info: Any, st: DetectSettings) -> None:
+    """Refuse an ortho too coarse for rail heads."""
     if info.gsd_m > st.max_gsd_m:
         raise InputError(
             f"{info.path}: ground sample distance {info.gsd_m * 100:.1f} cm is too coarse for rail heads "
             f"(detect.max_gsd_m = {st.max_gsd_m * 100:.1f} cm)",
             hint="use an ortho of 3 cm or finer",
         )
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    params = track_params(st)
-    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
-    halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / info.gsd_m / factor)) * factor
-    block = max(256, (st.block_px // factor) * factor)
-    cores = list(reader.blocks(block, halo))
-    polys = _training_polygons(training, info.crs) if training is not None else None
-    cache: dict[tuple[int, int, int, int], _Block] = {}
-    model, train_info = _train(reader, cores, st, params, factor, polys, progress, halo, cache)
-    timings["train_s"] = time.perf_counter() - t0
-    warnings: list[str] = []
-    pieces: list[tc.RailPiece] = []
-    bstats = _BlockStats()
-    if model is None:
-        what = (
-            "the training polygons hold no labelled pixels: draw them over the ortho's data"
-            if polys is not None
-            else "bootstrap: no rail heads paired at gauge distance on the grey ortho; check detect.gauge_mm and "
-            "detect.rail_head_width_m, set detect.head_polarity, or give --training polygons"
-        )
-        warnings.append(f"{info.path.name}: no track found ({what})")
-    else:
-        progress.start(len(cores), "finding rails")
-        t1 = time.perf_counter()
-        if st.head_polarity == "auto" and "head_polarity" in train_info:
-            # The bootstrap's polarity (found on many rails, the foot's strips told apart) holds for every rail.
-            params = params.with_head_polarity(train_info["head_polarity"])
-        workers = _worker_count(st, len(cores))
-        if workers > 1:
-            pieces = _parallel_pieces(reader, cores, halo, model, factor, st, params, workers, progress, bstats)
-        else:
-            for core in cores:
-                blk = cache.pop(core, None) or _read_block(reader, core, halo, _gap_px(st, reader.info.gsd_m))
-                pieces += _block_pieces(blk, model, info.gsd_m, factor, st, params, bstats)
-                progress.advance()
-        cache.clear()
-        timings["blocks_s"] = time.perf_counter() - t1
-        train_info["workers"] = workers
-    t2 = time.perf_counter()
-    if st.method != "paper":
-        pieces = tc.link_pieces(pieces, params.chain)
-    pairs = tc.pair_rails(pieces, params.pair)
-    lost_pairs = len(pairs)
-    tracks: list[tc.Track] = []
-    used: set[int] = set()
-    for i, j in pairs:
-        trk = tc.track_geometry(pieces[i], pieces[j], params.gauge)
-        if trk is not None and trk.chainage_m[-1] - trk.chainage_m[0] >= st.min_track_m - st.gauge_step_m:
-            tracks.append(trk)
-            used.update((i, j))
-    unpaired = [p for k, p in enumerate(pieces) if k not in used]
-    row = tc.tolerance_row(st.tolerances, line_speed_kph)
-    devs, stats, defects = [], [], []
-    for trk in tracks:
-        dev = trk.gauge_mm - st.gauge_mm
-        status = tc.gauge_status(dev, row)
-        devs.append(dev)
-        stats.append(status)
-        defects.append(tc.defect_stretches(trk, dev, status, st.gauge_step_m))
-    timings["tracks_s"] = time.perf_counter() - t2
-    timings["total_s"] = time.perf_counter() - t0
-    steps = _step_counts(train_info, bstats, len(pieces), lost_pairs, tracks, info.gsd_m)
-    if model is not None:
-        lost = _lost_step(steps, st, info.gsd_m, factor)
-        if not tracks:
-            warnings.append(f"{info.path.name}: no track found ({lost})" if lost else f"{info.path.name}: no track found")
-        elif lost and steps["track_length_m"] < st.min_track_m * 5:
-            warnings.append(f"{info.path.name}: little track found ({steps['track_length_m']:.1f} m; {lost})")
-    n_def = sum(len(d) for d in defects)
-    if n_def:
-        warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
-    log.info(
-        "%s: %d track(s), %d unpaired rail piece(s), %d defect stretch(es) in %.1f s",
-        info.path.name, len(tracks), len(unpaired), n_def, timings["total_s"],
+
+
+def _untrained(polygons: bool) -> str:
+    """Why no classifier was trained: the polygons held no pixel, or the bootstrap paired no heads."""
+    if polygons:
+        return "the training polygons hold no labelled pixels: draw them over the ortho's data"
+    return (
+        "bootstrap: no rail heads paired at gauge distance on the grey ortho; check detect.gauge_mm and "
+        "detect.rail_head_width_m, set detect.head_polarity, or give --training polygons"
     )
-    extra = dict(train_info)
-    extra.update({"blocks": len(cores), "chain_factor": factor, "tolerance_row": row, "rail_pieces": len(pieces), "steps": steps})
-    return DetectionResult(info.crs, info.gsd_m, tracks, unpaired, devs, stats, defects, warnings, timings, extra, model)
+
+
+def _find_pieces(
+    reader: OrthoReader, cores: list[tuple[int, int, int, int]], cache: dict[tuple[int, int, int, int], _Block],
+    layout: _Layout, model: TrackModel, st: DetectSettings, params: TrackParams, train_info: dict[str, Any],
+    progress: Progress, bstats: _BlockStats,
+) -> list[tc.RailPiece]:
+    """The rail pieces of every block (world coordinates), in worker threads when there are enough blocks.
+
+    The blocks training read come from ``cache`` (emptied); ``train_info`` records the workers.
+    """
+    progress.start(len(cores), "finding rails")
+    if st.head_polarity == "auto" and "head_polarity" in train_info:
+        # The bootstrap's polarity (found on many rails, the foot's strips told apart) holds for every rail.
+        params = params.with_head_polarity(train_info["head_polarity"])
+    workers = _worker_count(st, len(cores))
+    pieces: list[tc.RailPiece] = []
+    if workers > 1:
+        pieces = _parallel_pieces(reader, cores, layout.halo, model, layout.factor, st, params, workers, progress, bstats)
+    else:
+        for core in cores:
+            blk = cache.pop(core, None) or _read_block(reader, core, layout.halo, _gap_px(st, reader.info.gsd_m))
+            pieces += _block_pieces(blk, model, reader.info.gsd_m, layout.factor, st, params, bstats)
+            progress.advance()
+    cache.clear()
+    train_info["workers"] = workers
+    return pieces
+
+
+def _lost_warnings(
+    name: str, steps: dict[str, Any], st: DetectSettings, gsd_m: float, factor: int, tracks: list[tc.Track]
+) -> list[str]:
+    """No track, or little: where the rails were lost, and what to try (see :func:`_lost_step`)."""
+    lost = _lost_step(steps, st, gsd_m, factor)
+    if not tracks:
+        return [f"{name}: no track found ({lost})" if lost else f"{name}: no track found"]
+    if lost and steps["track_length_m"] < st.min_track_m * 5:
+        return [f"{name}: little track found ({steps['track_length_m']:.1f} m; {lost})"]
+    return []
 
 
 # --------------------------------------------------------------------------- outputs
@@ -768,7 +798,7 @@ def _debug_centre(reader: OrthoReader, res: DetectionResult) -> NDArray[np.float
     if res.unpaired:
         c = res.unpaired[0].centre
         return np.asarray(c[len(c) // 2], float)
-    rgb, valid, scale = reader.read_overview(512)
+    _, valid, scale = reader.read_overview(512)
     ys, xs = np.nonzero(valid)
     if xs.size == 0:
         xs, ys = np.array([valid.shape[1] / 2]), np.array([valid.shape[0] / 2])

@@ -67,10 +67,16 @@ from railsight.core.track_params import (
     ProfileParams,
     TrackParams,
 )
+from railsight.core.track_vectors import track_vectors
 from railsight.errors import InputError, ParameterError, ProjectError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
 from railsight.io.geotiff import OrthoReader
-from railsight.io.gpkg import Layer, line_layer, point_layer, read_polygons, write_gpkg
+from railsight.io.gpkg import read_polygons, write_gpkg
+
+# _layers and _line_length: the names the chunk merge below uses.
+from railsight.io.rails_gpkg import line_length as _line_length
+from railsight.io.rails_gpkg import rails_layers as _layers
+from railsight.io.rails_gpkg import write_rails_gpkg
 from railsight.pipeline import NullProgress, Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -708,57 +714,7 @@ def _lost_warnings(
 # --------------------------------------------------------------------------- outputs
 def vectors_of(res: DetectionResult) -> sm.TrackVectors:
     """The detection as plain vector records (what ``rails.gpkg`` holds), track ids 0.. in result order."""
-    out = sm.TrackVectors()
-    tabs = []
-    for k, trk in enumerate(res.tracks):
-        out.rails += [sm.RailLine(trk.left.centre, k, "left"), sm.RailLine(trk.right.centre, k, "right")]
-        out.centerlines.append(sm.CentreLine(trk.centerline, k))
-        n = len(trk.chainage_m)
-        tabs.append(sm.GaugeTable(
-            np.asarray(trk.points, float).reshape(-1, 2), np.full(n, k, np.int64), np.asarray(trk.chainage_m, float),
-            np.asarray(trk.gauge_mm, float), np.asarray(res.deviation_mm[k], float), np.asarray(res.status[k]).astype(object),
-        ))
-        out.defects += [sm.DefectLine(d.line, k, d.from_m, d.to_m, d.max_deviation_mm, d.status) for d in res.defects[k]]
-    if tabs:
-        out.gauge = sm.GaugeTable(*(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
-    return out
-
-
-def _line_length(xy: NDArray[np.float64]) -> float:
-    return round(float(np.sum(np.hypot(*np.diff(np.asarray(xy, float)[:, :2], axis=0).T))), 3)
-
-
-def _layers(vec: sm.TrackVectors) -> list[Layer]:
-    """The four layers of ``rails.gpkg`` (typed, written even when empty)."""
-
-    def lines(name: str, geoms: list[NDArray[np.float64]], attrs: dict[str, Any]) -> Layer:
-        typed = {k: np.asarray(v, dtype=object if k in ("side", "status") else (np.int64 if k == "track_id" else np.float64)) for k, v in attrs.items()}
-        layer = line_layer(name, geoms, typed)
-        layer.geometry_type = "LineString"
-        return layer
-
-    g = vec.gauge
-    gauge = point_layer(
-        "gauge", np.asarray(g.xy[:, 0], float), np.asarray(g.xy[:, 1], float),
-        attributes={
-            "track_id": np.asarray(g.track_id, np.int64), "chainage_m": np.round(np.asarray(g.chainage_m, float), 3),
-            "gauge_mm": np.round(np.asarray(g.gauge_mm, float), 2), "deviation_mm": np.round(np.asarray(g.deviation_mm, float), 2),
-            "status": np.asarray(g.status, dtype=object),
-        },
-    )
-    gauge.geometry_type = "Point"
-    r, c, d = vec.rails, vec.centerlines, vec.defects
-    return [
-        lines("rails", [x.coords for x in r], {
-            "track_id": [x.track_id for x in r], "side": [x.side for x in r], "length_m": [_line_length(x.coords) for x in r],
-        }),
-        lines("centerlines", [x.coords for x in c], {"track_id": [x.track_id for x in c], "length_m": [_line_length(x.coords) for x in c]}),
-        gauge,
-        lines("defects", [x.coords for x in d], {
-            "track_id": [x.track_id for x in d], "from_m": [round(x.from_m, 3) for x in d], "to_m": [round(x.to_m, 3) for x in d],
-            "max_deviation_mm": [round(x.max_deviation_mm, 2) for x in d], "status": [x.status for x in d],
-        }),
-    ]
+    return track_vectors(res.tracks, res.deviation_mm, res.status, res.defects)
 
 
 def quicklook(reader: OrthoReader, vec: sm.TrackVectors, max_side: int = 1600) -> bytes:
@@ -949,7 +905,7 @@ def write_outputs(
     """Write rails.gpkg, quicklook.png and detect.json (and with ``debug`` debug.png) into ``out_dir`` (each atomically)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     vec = vectors_of(res)
-    gpkg = write_gpkg(out_dir / "rails.gpkg", _layers(vec), res.crs)
+    gpkg = write_rails_gpkg(out_dir / "rails.gpkg", vec, res.crs)
     png = write_bytes_atomic(out_dir / "quicklook.png", quicklook(reader, vec))
     js = write_json_atomic(out_dir / "detect.json", _summary(res, settings, line_speed_kph, reader.path))
     out = [gpkg, png, js]

@@ -779,9 +779,70 @@ def debug_panel(
     the resolution the chain works at.
     """
     info = reader.info
-    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
+    factor = _layout(st, info.gsd_m).factor
     gsd = info.gsd_m * factor
     centre = _debug_centre(reader, res) if centre is None else np.asarray(centre, float)
+    win = _debug_window(reader, res, st, centre, factor)
+    h, w = win.valid.shape
+    scale = tile_px / max(h, w)
+    lab = np.full((h, w, 3), 128, np.uint8)
+    lab[win.labels == 0] = (30, 30, 30)
+    lab[win.labels == 1] = (60, 220, 60)
+    hough = _upscaled(win.dilated.astype(np.uint8) * 110, w, h, scale)
+    eq7 = _upscaled(win.edges.astype(np.uint8) * 90, w, h, scale)
+    for rec in win.trace:
+        _draw_hough_lines(hough, rec["lines"], (255, 60, 60), scale, tile_px)
+        _draw_hough_lines(eq7, rec["thick"], (60, 160, 255), scale, tile_px)
+        for x, y in rec["points"]:
+            cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
+    final = _upscaled(win.rgb, w, h, scale)
+    inv = ~info.transform
+    for trk in res.tracks:
+        for rail, colour in ((trk.left, (235, 40, 40)), (trk.right, (40, 90, 235))):
+            _draw_world_line(final, rail.centre, colour, inv, win.origin, factor, scale)
+    for piece in res.unpaired:
+        _draw_world_line(final, piece.centre, (250, 220, 0), inv, win.origin, factor, scale)
+
+    def tile(img: NDArray[Any], title: str) -> NDArray[np.uint8]:
+        return _framed(_upscaled(img, w, h, scale), title, tile_px)
+
+    tiles = [
+        tile(win.rgb, f"1 ortho ({gsd * 100:.1f} cm, {st.window_m:g} m)"),
+        tile(lab, "2 training labels (bootstrap)" if res.info.get("training") != "polygons" else "2 bootstrap labels (polygons used)"),
+        tile(win.prob, "3 classification: P(track)"),
+        tile(win.grey, "4 grey (Canny input)"),
+        tile(win.edges.astype(np.uint8) * 255, f"5 Canny ({st.canny_low}/{st.canny_high})"),
+        tile(win.dilated.astype(np.uint8) * 255, f"6 dilation ({st.dilate_px} px x{st.dilate_iterations})"),
+        _framed(hough, "7 Hough after slope constraint", tile_px),
+        _framed(eq7, "8 eq. 7: lines kept, rail points", tile_px),
+        _framed(final, "9 final rails (left red, right blue, unpaired yellow)", tile_px),
+    ]
+    panel = np.vstack([np.hstack([*tiles[i : i + 3]]) for i in range(0, 9, 3)])
+    ok, data = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+    if not ok:  # pragma: no cover - OpenCV always encodes PNG
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+@dataclass
+class _DebugWindow:
+    """One window of the chain's images (chain resolution) for the debug panel."""
+
+    origin: tuple[int, int]  # full-resolution (col, row) of the window's top-left pixel
+    rgb: NDArray[np.uint8]
+    valid: NDArray[np.bool_]
+    labels: NDArray[np.int8]
+    prob: NDArray[np.uint8]
+    grey: NDArray[np.uint8]
+    edges: NDArray[np.bool_]
+    dilated: NDArray[np.bool_]
+    trace: list[dict[str, Any]]
+
+
+def _debug_window(reader: OrthoReader, res: DetectionResult, st: DetectSettings, centre: NDArray[np.float64], factor: int) -> _DebugWindow:
+    """The chain run on one Hough window around ``centre`` (world), every step's image kept."""
+    info = reader.info
+    gsd = info.gsd_m * factor
     inv = ~info.transform
     col = inv.a * centre[0] + inv.b * centre[1] + inv.c
     row = inv.d * centre[0] + inv.e * centre[1] + inv.f
@@ -800,80 +861,44 @@ def debug_panel(
     else:
         prob = blur = np.zeros(valid.shape, np.uint8)
         edges = dil = np.zeros(valid.shape, bool)
-    h, w = valid.shape
-    scale = tile_px / max(h, w)
+    return _DebugWindow((c0, r0), rgb, valid, labels, prob, blur, edges, dil, trace)
 
-    def tile(img: NDArray[Any], title: str) -> NDArray[np.uint8]:
-        im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-        im = cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
-        out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
-        out[22 : 22 + im.shape[0], : im.shape[1]] = im
-        cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        return out
 
-    def draw_lines(base: NDArray[np.uint8], lines: NDArray[np.float64], colour: tuple[int, int, int]) -> None:
-        for rho, th in np.asarray(lines, float).reshape(-1, 2):
-            a, b = math.cos(th), math.sin(th)
-            x0, y0 = rho * a * scale, rho * b * scale
-            L = 2 * tile_px
-            p0 = (int(round((x0 - L * b) * 16)), int(round((y0 + L * a) * 16)))
-            p1 = (int(round((x0 + L * b) * 16)), int(round((y0 - L * a) * 16)))
-            cv2.line(base, p0, p1, colour, 1, cv2.LINE_AA, shift=4)
+def _upscaled(img: NDArray[Any], w: int, h: int, scale: float) -> NDArray[np.uint8]:
+    """A window image (grey or RGB) as RGB, enlarged by ``scale`` (nearest neighbour)."""
+    im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
+    return cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
 
-    def big(img: NDArray[Any]) -> NDArray[np.uint8]:
-        im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-        return cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
 
-    lab = np.full((h, w, 3), 128, np.uint8)
-    lab[labels == 0] = (30, 30, 30)
-    lab[labels == 1] = (60, 220, 60)
-    hough = big(dil.astype(np.uint8) * 110)
-    eq7 = big(edges.astype(np.uint8) * 90)
-    for rec in trace:
-        draw_lines(hough, rec["lines"], (255, 60, 60))
-        draw_lines(eq7, rec["thick"], (60, 160, 255))
-        for x, y in rec["points"]:
-            cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
-    final = big(rgb)
-    t = info.transform
-    for k, trk in enumerate(res.tracks):
-        for rail, colour in ((trk.left, (235, 40, 40)), (trk.right, (40, 90, 235))):
-            xy = rail.centre
-            cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
-            rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
-            pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
-            cv2.polylines(final, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
-    for piece in res.unpaired:
-        xy = piece.centre
-        cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
-        rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
-        pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
-        cv2.polylines(final, [pts], False, (250, 220, 0), 1, cv2.LINE_AA, shift=4)
-    del t
+def _framed(img: NDArray[np.uint8], title: str, tile_px: int) -> NDArray[np.uint8]:
+    """A panel tile: the image under a title bar, on white."""
+    out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
+    out[22 : 22 + img.shape[0], : img.shape[1]] = img
+    cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
 
-    def framed(img: NDArray[np.uint8], title: str) -> NDArray[np.uint8]:
-        out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
-        out[22 : 22 + img.shape[0], : img.shape[1]] = img
-        cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        return out
 
-    tiles = [
-        tile(rgb, f"1 ortho ({gsd * 100:.1f} cm, {st.window_m:g} m)"),
-        tile(lab, "2 training labels (bootstrap)" if res.info.get("training") != "polygons" else "2 bootstrap labels (polygons used)"),
-        tile(prob, "3 classification: P(track)"),
-        tile(blur, "4 grey (Canny input)"),
-        tile(edges.astype(np.uint8) * 255, f"5 Canny ({st.canny_low}/{st.canny_high})"),
-        tile(dil.astype(np.uint8) * 255, f"6 dilation ({st.dilate_px} px x{st.dilate_iterations})"),
-        framed(hough, "7 Hough after slope constraint"),
-        framed(eq7, "8 eq. 7: lines kept, rail points"),
-        framed(final, "9 final rails (left red, right blue, unpaired yellow)"),
-    ]
-    rows_img = [np.hstack([*tiles[i : i + 3]]) for i in range(0, 9, 3)]
-    panel = np.vstack(rows_img)
-    ok, data = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-    if not ok:  # pragma: no cover - OpenCV always encodes PNG
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
+def _draw_hough_lines(base: NDArray[np.uint8], lines: NDArray[np.float64], colour: tuple[int, int, int], scale: float, tile_px: int) -> None:
+    """Draw ``(ρ, θ)`` lines (window pixels) across a tile enlarged by ``scale``."""
+    for rho, th in np.asarray(lines, float).reshape(-1, 2):
+        a, b = math.cos(th), math.sin(th)
+        x0, y0 = rho * a * scale, rho * b * scale
+        L = 2 * tile_px
+        p0 = (int(round((x0 - L * b) * 16)), int(round((y0 + L * a) * 16)))
+        p1 = (int(round((x0 + L * b) * 16)), int(round((y0 - L * a) * 16)))
+        cv2.line(base, p0, p1, colour, 1, cv2.LINE_AA, shift=4)
+
+
+def _draw_world_line(
+    base: NDArray[np.uint8], xy: NDArray[np.float64], colour: tuple[int, int, int], inv: Any, origin: tuple[int, int],
+    factor: int, scale: float,
+) -> None:
+    """Draw a world polyline on a window tile (window top-left ``origin`` at full resolution, chain ``factor``, ``scale``)."""
+    c0, r0 = origin
+    cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
+    rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
+    pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
+    cv2.polylines(base, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
 
 
 def _summary(res: DetectionResult, settings: DetectSettings, line_speed_kph: float, source: Path) -> dict[str, Any]:

@@ -271,7 +271,7 @@ def corridor_surface(
         )
     ground = grid_ground(sp, dp, zp, (s_range[0] - 1, s_range[1] + 1), width, cfg.ground_cell_m, cfg.ground_max_above_m)
     rails: tuple[RailBand, ...] = ()
-    report: dict[str, Any] = {"points": int(len(sp))}
+    report: dict[str, Any] = {"points": len(sp)}
     if cfg.rails is not None:
         rails, report["rails"] = fit_rail_bands(axis, sp, dp, zp, ground, views, image, feather, cfg.rails, s_range, progress)
     return TrackSurface(axis, ground, rails), s_range, report
@@ -305,8 +305,8 @@ def corridor_grid(
     minx, miny, maxx, maxy = poly.bounds
     g = gsd_m
     x0, y1 = math.floor(minx / g) * g, math.ceil(maxy / g) * g
-    w = int(math.ceil((maxx - x0) / g))
-    h = int(math.ceil((y1 - miny) / g))
+    w = math.ceil((maxx - x0) / g)
+    h = math.ceil((y1 - miny) / g)
     return OrthoGrid(x0, y1, g, w, h), poly
 
 
@@ -372,7 +372,7 @@ def tile_fields(
     fi = np.interp(np.arange(h), ci, np.arange(len(ci))).astype(np.float32)
     fj = np.interp(np.arange(w), cj, np.arange(len(cj))).astype(np.float32)
     FJ, FI = np.meshgrid(fj, fi)
-    ups: list[NDArray[np.float32]] = []
+    ups: list[NDArray[Any]] = []
     for k in range(0, len(channels), 4):
         # Chainage relative to the tile's mean keeps float32 interpolation exact to micrometres.
         src = np.ascontiguousarray(np.stack(channels[k : k + 4], axis=-1).astype(np.float32))

@@ -46,7 +46,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,16 +58,31 @@ from railsight.config import DetectSettings, Settings
 from railsight.core import rails as rc
 from railsight.core import seams as sm
 from railsight.core import track as tc
+from railsight.core.track_params import (
+    BootstrapParams,
+    ChainParams,
+    GaugeParams,
+    HoughParams,
+    PairParams,
+    ProfileParams,
+    TrackParams,
+)
+from railsight.core.track_vectors import track_vectors
 from railsight.errors import InputError, ParameterError, ProjectError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
 from railsight.io.geotiff import OrthoReader
-from railsight.io.gpkg import Layer, line_layer, point_layer, read_polygons, write_gpkg
+from railsight.io.gpkg import read_polygons, write_gpkg
+
+# _layers and _line_length: the names the chunk merge below uses.
+from railsight.io.rails_gpkg import line_length as _line_length
+from railsight.io.rails_gpkg import rails_layers as _layers
+from railsight.io.rails_gpkg import write_rails_gpkg
 from railsight.pipeline import NullProgress, Progress, Stage, StageResult
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "merge_chunk_detections", "run", "vectors_of", "write_outputs"]
+__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "merge_chunk_detections", "run", "track_params", "vectors_of", "write_outputs"]
 
 _TRACK_CLASSES = {"track", "rail", "rails", "1", "true", "yes"}
 _OTHER_CLASSES = {"non-track", "nontrack", "non_track", "other", "background", "0", "false", "no"}
@@ -88,6 +103,36 @@ class DetectionResult:
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
     classifier: Any = None  # the TrackModel trained (for the debug panel); None when none was trained
+
+
+def track_params(st: DetectSettings) -> TrackParams:
+    """The core's parameters of the chain and the track measures, from the ``detect`` settings (the one place they are built)."""
+    hough = HoughParams(
+        rail_head_width_m=st.rail_head_width_m, hough_votes=st.hough_votes, hough_theta_deg=st.hough_theta_deg,
+        hough_max_lines=st.hough_max_lines, slope_tolerance_deg=st.slope_tolerance_deg, dilate_px=st.dilate_px,
+        dilate_iterations=st.dilate_iterations, thickness_tolerance_px=st.thickness_tolerance_px,
+        partner_ratio=st.partner_ratio, min_segment_m=st.min_segment_m, max_gap_m=st.max_gap_m,
+    )
+    return TrackParams(
+        hough=hough,
+        bootstrap=BootstrapParams(
+            hough=hough, gauge_mm=st.gauge_mm, head_polarity=st.head_polarity, window_m=st.window_m,
+            window_overlap=st.window_overlap, pair_tolerance_mm=st.pair_tolerance_mm,
+        ),
+        chain=ChainParams(
+            link_gap_m=st.link_gap_m, slope_tolerance_deg=st.slope_tolerance_deg, station_step_m=st.station_step_m,
+            min_segment_m=st.min_segment_m,
+        ),
+        profile=ProfileParams(
+            rail_head_width_m=st.rail_head_width_m, station_step_m=st.station_step_m, head_polarity=st.head_polarity,
+            min_contrast=st.min_contrast, extend_m=st.extend_m, max_gap_m=st.max_gap_m, smooth_m=st.smooth_m,
+        ),
+        pair=PairParams(
+            gauge_mm=st.gauge_mm, rail_head_width_m=st.rail_head_width_m, pair_tolerance_mm=st.pair_tolerance_mm,
+            station_step_m=st.station_step_m, min_track_m=st.min_track_m,
+        ),
+        gauge=GaugeParams(gauge_step_m=st.gauge_step_m, station_step_m=st.station_step_m),
+    )
 
 
 # --------------------------------------------------------------------------- training data
@@ -243,7 +288,7 @@ def _chain_images(
 
 
 def _train(
-    reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, factor: int,
+    reader: OrthoReader, blocks: list[tuple[int, int, int, int]], st: DetectSettings, params: TrackParams, factor: int,
     training: tuple[list[Any], list[int]] | None, progress: Progress, halo: int = 0,
     cache: dict[tuple[int, int, int, int], _Block] | None = None,
 ) -> tuple[TrackModel | None, dict[str, Any]]:
@@ -283,7 +328,7 @@ def _train(
             labels[~valid] = -1
             found = int((labels == 1).sum())
         else:
-            labels, found, pol = rc.bootstrap_labels(rgb, valid, gsd, st)
+            labels, found, pol = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap)
             pairs += found
             if found and pol:  # heads found on a colour channel have no grey polarity
                 polarities.append(pol)
@@ -338,7 +383,7 @@ def _clip_to_core(piece: tc.RailPiece, blk: _Block) -> list[tc.RailPiece]:
     h = blk.halo
     x, y = piece.centre[:, 0], piece.centre[:, 1]
     inside = (x >= h - 0.5) & (x < h + blk.width - 0.5) & (y >= h - 0.5) & (y < h + blk.height - 0.5)
-    out = []
+    out: list[tc.RailPiece] = []
     idx = np.flatnonzero(inside)
     if idx.size == 0:
         return out
@@ -348,13 +393,14 @@ def _clip_to_core(piece: tc.RailPiece, blk: _Block) -> list[tc.RailPiece]:
     return out
 
 
-def _bright(st: DetectSettings) -> DetectSettings:
-    """The settings for measuring on the heads' colour axis, on which a head is brighter than its surroundings."""
-    return st if st.head_polarity == "bright" else st.model_copy(update={"head_polarity": "bright"})
+def _bright(profile: ProfileParams) -> ProfileParams:
+    """The parameters for measuring on the heads' colour axis, on which a head is brighter than its surroundings."""
+    return profile if profile.head_polarity == "bright" else replace(profile, head_polarity="bright")
 
 
 def _block_pieces(
-    blk: _Block, model: TrackModel, gsd_full: float, factor: int, st: DetectSettings, stats: _BlockStats | None = None,
+    blk: _Block, model: TrackModel, gsd_full: float, factor: int, st: DetectSettings, params: TrackParams,
+    stats: _BlockStats | None = None,
 ) -> list[tc.RailPiece]:
     """Rail pieces (world coordinates) whose stations lie in the block's core."""
     rgb, valid = _downsample(blk.rgb, blk.valid, factor)
@@ -366,9 +412,9 @@ def _block_pieces(
     for k, (edges, dil, grad) in enumerate(_chain_inputs(rgb, valid, model, gsd, st, stats)):
         if st.method == "paper":
             side = max(valid.shape) * gsd
-            found = rc.all_window_segments(dil, edges, grad, gsd, st, side, 0.0, oriented=False, stats=stats.chain)
+            found = rc.all_window_segments(dil, edges, grad, gsd, params.hough, side, 0.0, oriented=False, stats=stats.chain)
         else:
-            found = rc.all_window_segments(dil, edges, grad, gsd, st, st.window_m, st.window_overlap, stats=stats.chain)
+            found = rc.all_window_segments(dil, edges, grad, gsd, params.hough, st.window_m, st.window_overlap, stats=stats.chain)
         # The colour axis adds the rails the plain grey missed, not a second copy of those it found.
         segs += found if k == 0 else rc.not_beside(found, segs, st.rail_head_width_m / gsd)
     # Chain-resolution pixels to full-resolution pixels.
@@ -383,25 +429,25 @@ def _block_pieces(
     pieces: list[tc.RailPiece] = []
     if st.method == "paper" or not st.subpixel:
         if st.method == "paper":
-            pieces = [tc.straight_piece(s, gsd_full, st) for s in segs]
+            pieces = [tc.straight_piece(s, gsd_full, params.profile) for s in segs]
             stats.lines += len(segs)
         else:
-            for line in tc.chain_segments(segs, gsd_full, st):
+            for line in tc.chain_segments(segs, gsd_full, params.chain):
                 stats.lines += 1
-                pieces.append(tc.straight_piece(rc.Segment(tuple(line[0]), tuple(line[-1]), 0, 0.0, 0.0), gsd_full, st))
+                pieces.append(tc.straight_piece(rc.Segment(tuple(line[0]), tuple(line[-1]), 0, 0.0, 0.0), gsd_full, params.profile))
     else:
         # The heads are measured on the plain grey and, when training found one, along the heads' colour
         # axis (where they are brighter than what lies beside them by construction); the image on which a
         # rail measures at more stations is the one its head shows on.
-        greys = [(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), st)]
+        greys = [(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), params.profile)]
         if model.head_axis is not None:
-            greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(st)))
-        for line in tc.chain_segments(segs, gsd_full, st):
+            greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(params.profile)))
+        for line in tc.chain_segments(segs, gsd_full, params.chain):
             stats.lines += 1
-            found = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
-            if found:
+            measured = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
+            if measured:
                 # The plain grey's measure unless the colour axis measures the rail markedly longer.
-                pieces.append(max(found, key=lambda p: len(p.centre) * (1.0 if p is found[0] else 0.8)))
+                pieces.append(max(measured, key=lambda p: len(p.centre) * (1.0 if p is measured[0] else 0.8)))
     stats.pieces += len(pieces)
     out = []
     for p in pieces:
@@ -422,7 +468,7 @@ def _worker_count(st: DetectSettings, blocks: int) -> int:
 
 def _parallel_pieces(
     reader: OrthoReader, cores: list[tuple[int, int, int, int]], halo: int, model: TrackModel, factor: int,
-    st: DetectSettings, workers: int, progress: Progress, stats: _BlockStats,
+    st: DetectSettings, params: TrackParams, workers: int, progress: Progress, stats: _BlockStats,
 ) -> list[tc.RailPiece]:
     """Blocks in worker threads, each with its own reader (GDAL datasets are not shared between threads).
 
@@ -446,7 +492,7 @@ def _parallel_pieces(
                 opened.append(rd)
         blk = _read_block(rd, core, halo, _gap_px(st, rd.info.gsd_m))
         own = _BlockStats()
-        return _block_pieces(blk, model, rd.info.gsd_m, factor, st, own), own
+        return _block_pieces(blk, model, rd.info.gsd_m, factor, st, params, own), own
 
     pieces: list[tc.RailPiece] = []
     try:
@@ -548,146 +594,127 @@ def detect_rails(
     progress = progress or NullProgress()
     st = settings
     info = reader.info
+    _check_gsd(info, st)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    params = track_params(st)
+    layout = _layout(st, info.gsd_m)
+    cores = list(reader.blocks(layout.block, layout.halo))
+    polys = _training_polygons(training, info.crs) if training is not None else None
+    cache: dict[tuple[int, int, int, int], _Block] = {}
+    model, train_info = _train(reader, cores, st, params, layout.factor, polys, progress, layout.halo, cache)
+    timings["train_s"] = time.perf_counter() - t0
+    warnings: list[str] = []
+    pieces: list[tc.RailPiece] = []
+    bstats = _BlockStats()
+    if model is None:
+        warnings.append(f"{info.path.name}: no track found ({_untrained(polys is not None)})")
+    else:
+        t1 = time.perf_counter()
+        pieces = _find_pieces(reader, cores, cache, layout, model, st, params, train_info, progress, bstats)
+        timings["blocks_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    row = tc.tolerance_row(st.tolerances, line_speed_kph)
+    found = tc.assemble_tracks(pieces, params, row, link=st.method != "paper")
+    timings["tracks_s"] = time.perf_counter() - t2
+    timings["total_s"] = time.perf_counter() - t0
+    steps = _step_counts(train_info, bstats, len(found.pieces), found.pairs, found.tracks, info.gsd_m)
+    if model is not None:
+        warnings += _lost_warnings(info.path.name, steps, st, info.gsd_m, layout.factor, found.tracks)
+    n_def = sum(len(d) for d in found.defects)
+    if n_def:
+        warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
+    log.info(
+        "%s: %d track(s), %d unpaired rail piece(s), %d defect stretch(es) in %.1f s",
+        info.path.name, len(found.tracks), len(found.unpaired), n_def, timings["total_s"],
+    )
+    extra = dict(train_info)
+    extra.update({"blocks": len(cores), "chain_factor": layout.factor, "tolerance_row": row, "rail_pieces": len(found.pieces), "steps": steps})
+    return DetectionResult(
+        info.crs, info.gsd_m, found.tracks, found.unpaired, found.deviation_mm, found.status, found.defects, warnings, timings, extra,
+        model,
+    )
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """How the ortho is cut: the chain's resolution factor, the block side and its halo (full-resolution pixels)."""
+
+    factor: int
+    block: int
+    halo: int
+
+
+def _layout(st: DetectSettings, gsd_m: float) -> _Layout:
+    """The paper's chain runs at full resolution on whole blocks; railsight's at ``chain_gsd_m`` with a halo of one window."""
+    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / gsd_m)))
+    halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / gsd_m / factor)) * factor
+    return _Layout(factor, max(256, (st.block_px // factor) * factor), halo)
+
+
+def _check_gsd(info: Any, st: DetectSettings) -> None:
+    """Refuse an ortho too coarse for rail heads."""
     if info.gsd_m > st.max_gsd_m:
         raise InputError(
             f"{info.path}: ground sample distance {info.gsd_m * 100:.1f} cm is too coarse for rail heads "
             f"(detect.max_gsd_m = {st.max_gsd_m * 100:.1f} cm)",
             hint="use an ortho of 3 cm or finer",
         )
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
-    halo = 0 if st.method == "paper" else int(math.ceil((0.5 * st.window_m + 0.5) / info.gsd_m / factor)) * factor
-    block = max(256, (st.block_px // factor) * factor)
-    cores = list(reader.blocks(block, halo))
-    polys = _training_polygons(training, info.crs) if training is not None else None
-    cache: dict[tuple[int, int, int, int], _Block] = {}
-    model, train_info = _train(reader, cores, st, factor, polys, progress, halo, cache)
-    timings["train_s"] = time.perf_counter() - t0
-    warnings: list[str] = []
-    pieces: list[tc.RailPiece] = []
-    bstats = _BlockStats()
-    if model is None:
-        what = (
-            "the training polygons hold no labelled pixels: draw them over the ortho's data"
-            if polys is not None
-            else "bootstrap: no rail heads paired at gauge distance on the grey ortho; check detect.gauge_mm and "
-            "detect.rail_head_width_m, set detect.head_polarity, or give --training polygons"
-        )
-        warnings.append(f"{info.path.name}: no track found ({what})")
-    else:
-        progress.start(len(cores), "finding rails")
-        t1 = time.perf_counter()
-        if st.head_polarity == "auto" and "head_polarity" in train_info:
-            # The bootstrap's polarity (found on many rails, the foot's strips told apart) holds for every rail.
-            st = st.model_copy(update={"head_polarity": train_info["head_polarity"]})
-        workers = _worker_count(st, len(cores))
-        if workers > 1:
-            pieces = _parallel_pieces(reader, cores, halo, model, factor, st, workers, progress, bstats)
-        else:
-            for core in cores:
-                blk = cache.pop(core, None) or _read_block(reader, core, halo, _gap_px(st, reader.info.gsd_m))
-                pieces += _block_pieces(blk, model, info.gsd_m, factor, st, bstats)
-                progress.advance()
-        cache.clear()
-        timings["blocks_s"] = time.perf_counter() - t1
-        train_info["workers"] = workers
-    t2 = time.perf_counter()
-    if st.method != "paper":
-        pieces = tc.link_pieces(pieces, st)
-    pairs = tc.pair_rails(pieces, st)
-    lost_pairs = len(pairs)
-    tracks: list[tc.Track] = []
-    used: set[int] = set()
-    for i, j in pairs:
-        trk = tc.track_geometry(pieces[i], pieces[j], st)
-        if trk is not None and trk.chainage_m[-1] - trk.chainage_m[0] >= st.min_track_m - st.gauge_step_m:
-            tracks.append(trk)
-            used.update((i, j))
-    unpaired = [p for k, p in enumerate(pieces) if k not in used]
-    row = tc.tolerance_row(st.tolerances, line_speed_kph)
-    devs, stats, defects = [], [], []
-    for trk in tracks:
-        dev = trk.gauge_mm - st.gauge_mm
-        status = tc.gauge_status(dev, row)
-        devs.append(dev)
-        stats.append(status)
-        defects.append(tc.defect_stretches(trk, dev, status, st.gauge_step_m))
-    timings["tracks_s"] = time.perf_counter() - t2
-    timings["total_s"] = time.perf_counter() - t0
-    steps = _step_counts(train_info, bstats, len(pieces), lost_pairs, tracks, info.gsd_m)
-    if model is not None:
-        lost = _lost_step(steps, st, info.gsd_m, factor)
-        if not tracks:
-            warnings.append(f"{info.path.name}: no track found ({lost})" if lost else f"{info.path.name}: no track found")
-        elif lost and steps["track_length_m"] < st.min_track_m * 5:
-            warnings.append(f"{info.path.name}: little track found ({steps['track_length_m']:.1f} m; {lost})")
-    n_def = sum(len(d) for d in defects)
-    if n_def:
-        warnings.append(f"{n_def} gauge defect stretch(es) out of tolerance for {line_speed_kph:g} km/h")
-    log.info(
-        "%s: %d track(s), %d unpaired rail piece(s), %d defect stretch(es) in %.1f s",
-        info.path.name, len(tracks), len(unpaired), n_def, timings["total_s"],
+
+
+def _untrained(polygons: bool) -> str:
+    """Why no classifier was trained: the polygons held no pixel, or the bootstrap paired no heads."""
+    if polygons:
+        return "the training polygons hold no labelled pixels: draw them over the ortho's data"
+    return (
+        "bootstrap: no rail heads paired at gauge distance on the grey ortho; check detect.gauge_mm and "
+        "detect.rail_head_width_m, set detect.head_polarity, or give --training polygons"
     )
-    extra = dict(train_info)
-    extra.update({"blocks": len(cores), "chain_factor": factor, "tolerance_row": row, "rail_pieces": len(pieces), "steps": steps})
-    return DetectionResult(info.crs, info.gsd_m, tracks, unpaired, devs, stats, defects, warnings, timings, extra, model)
+
+
+def _find_pieces(
+    reader: OrthoReader, cores: list[tuple[int, int, int, int]], cache: dict[tuple[int, int, int, int], _Block],
+    layout: _Layout, model: TrackModel, st: DetectSettings, params: TrackParams, train_info: dict[str, Any],
+    progress: Progress, bstats: _BlockStats,
+) -> list[tc.RailPiece]:
+    """The rail pieces of every block (world coordinates), in worker threads when there are enough blocks.
+
+    The blocks training read come from ``cache`` (emptied); ``train_info`` records the workers.
+    """
+    progress.start(len(cores), "finding rails")
+    if st.head_polarity == "auto" and "head_polarity" in train_info:
+        # The bootstrap's polarity (found on many rails, the foot's strips told apart) holds for every rail.
+        params = params.with_head_polarity(train_info["head_polarity"])
+    workers = _worker_count(st, len(cores))
+    pieces: list[tc.RailPiece] = []
+    if workers > 1:
+        pieces = _parallel_pieces(reader, cores, layout.halo, model, layout.factor, st, params, workers, progress, bstats)
+    else:
+        for core in cores:
+            blk = cache.pop(core, None) or _read_block(reader, core, layout.halo, _gap_px(st, reader.info.gsd_m))
+            pieces += _block_pieces(blk, model, reader.info.gsd_m, layout.factor, st, params, bstats)
+            progress.advance()
+    cache.clear()
+    train_info["workers"] = workers
+    return pieces
+
+
+def _lost_warnings(
+    name: str, steps: dict[str, Any], st: DetectSettings, gsd_m: float, factor: int, tracks: list[tc.Track]
+) -> list[str]:
+    """No track, or little: where the rails were lost, and what to try (see :func:`_lost_step`)."""
+    lost = _lost_step(steps, st, gsd_m, factor)
+    if not tracks:
+        return [f"{name}: no track found ({lost})" if lost else f"{name}: no track found"]
+    if lost and steps["track_length_m"] < st.min_track_m * 5:
+        return [f"{name}: little track found ({steps['track_length_m']:.1f} m; {lost})"]
+    return []
 
 
 # --------------------------------------------------------------------------- outputs
 def vectors_of(res: DetectionResult) -> sm.TrackVectors:
     """The detection as plain vector records (what ``rails.gpkg`` holds), track ids 0.. in result order."""
-    out = sm.TrackVectors()
-    tabs = []
-    for k, trk in enumerate(res.tracks):
-        out.rails += [sm.RailLine(trk.left.centre, k, "left"), sm.RailLine(trk.right.centre, k, "right")]
-        out.centerlines.append(sm.CentreLine(trk.centerline, k))
-        n = len(trk.chainage_m)
-        tabs.append(sm.GaugeTable(
-            np.asarray(trk.points, float).reshape(-1, 2), np.full(n, k, np.int64), np.asarray(trk.chainage_m, float),
-            np.asarray(trk.gauge_mm, float), np.asarray(res.deviation_mm[k], float), np.asarray(res.status[k]).astype(object),
-        ))
-        out.defects += [sm.DefectLine(d.line, k, d.from_m, d.to_m, d.max_deviation_mm, d.status) for d in res.defects[k]]
-    if tabs:
-        out.gauge = sm.GaugeTable(*(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
-    return out
-
-
-def _line_length(xy: NDArray[np.float64]) -> float:
-    return round(float(np.sum(np.hypot(*np.diff(np.asarray(xy, float)[:, :2], axis=0).T))), 3)
-
-
-def _layers(vec: sm.TrackVectors) -> list[Layer]:
-    """The four layers of ``rails.gpkg`` (typed, written even when empty)."""
-
-    def lines(name: str, geoms: list[NDArray[np.float64]], attrs: dict[str, Any]) -> Layer:
-        typed = {k: np.asarray(v, dtype=object if k in ("side", "status") else (np.int64 if k == "track_id" else np.float64)) for k, v in attrs.items()}
-        layer = line_layer(name, geoms, typed)
-        layer.geometry_type = "LineString"
-        return layer
-
-    g = vec.gauge
-    gauge = point_layer(
-        "gauge", np.asarray(g.xy[:, 0], float), np.asarray(g.xy[:, 1], float),
-        attributes={
-            "track_id": np.asarray(g.track_id, np.int64), "chainage_m": np.round(np.asarray(g.chainage_m, float), 3),
-            "gauge_mm": np.round(np.asarray(g.gauge_mm, float), 2), "deviation_mm": np.round(np.asarray(g.deviation_mm, float), 2),
-            "status": np.asarray(g.status, dtype=object),
-        },
-    )
-    gauge.geometry_type = "Point"
-    r, c, d = vec.rails, vec.centerlines, vec.defects
-    return [
-        lines("rails", [x.coords for x in r], {
-            "track_id": [x.track_id for x in r], "side": [x.side for x in r], "length_m": [_line_length(x.coords) for x in r],
-        }),
-        lines("centerlines", [x.coords for x in c], {"track_id": [x.track_id for x in c], "length_m": [_line_length(x.coords) for x in c]}),
-        gauge,
-        lines("defects", [x.coords for x in d], {
-            "track_id": [x.track_id for x in d], "from_m": [round(x.from_m, 3) for x in d], "to_m": [round(x.to_m, 3) for x in d],
-            "max_deviation_mm": [round(x.max_deviation_mm, 2) for x in d], "status": [x.status for x in d],
-        }),
-    ]
+    return track_vectors(res.tracks, res.deviation_mm, res.status, res.defects)
 
 
 def quicklook(reader: OrthoReader, vec: sm.TrackVectors, max_side: int = 1600) -> bytes:
@@ -727,7 +754,7 @@ def _debug_centre(reader: OrthoReader, res: DetectionResult) -> NDArray[np.float
     if res.unpaired:
         c = res.unpaired[0].centre
         return np.asarray(c[len(c) // 2], float)
-    rgb, valid, scale = reader.read_overview(512)
+    _, valid, scale = reader.read_overview(512)
     ys, xs = np.nonzero(valid)
     if xs.size == 0:
         xs, ys = np.array([valid.shape[1] / 2]), np.array([valid.shape[0] / 2])
@@ -752,9 +779,70 @@ def debug_panel(
     the resolution the chain works at.
     """
     info = reader.info
-    factor = 1 if st.method == "paper" else max(1, int(round(st.chain_gsd_m / info.gsd_m)))
+    factor = _layout(st, info.gsd_m).factor
     gsd = info.gsd_m * factor
     centre = _debug_centre(reader, res) if centre is None else np.asarray(centre, float)
+    win = _debug_window(reader, res, st, centre, factor)
+    h, w = win.valid.shape
+    scale = tile_px / max(h, w)
+    lab = np.full((h, w, 3), 128, np.uint8)
+    lab[win.labels == 0] = (30, 30, 30)
+    lab[win.labels == 1] = (60, 220, 60)
+    hough = _upscaled(win.dilated.astype(np.uint8) * 110, w, h, scale)
+    eq7 = _upscaled(win.edges.astype(np.uint8) * 90, w, h, scale)
+    for rec in win.trace:
+        _draw_hough_lines(hough, rec["lines"], (255, 60, 60), scale, tile_px)
+        _draw_hough_lines(eq7, rec["thick"], (60, 160, 255), scale, tile_px)
+        for x, y in rec["points"]:
+            cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
+    final = _upscaled(win.rgb, w, h, scale)
+    inv = ~info.transform
+    for trk in res.tracks:
+        for rail, colour in ((trk.left, (235, 40, 40)), (trk.right, (40, 90, 235))):
+            _draw_world_line(final, rail.centre, colour, inv, win.origin, factor, scale)
+    for piece in res.unpaired:
+        _draw_world_line(final, piece.centre, (250, 220, 0), inv, win.origin, factor, scale)
+
+    def tile(img: NDArray[Any], title: str) -> NDArray[np.uint8]:
+        return _framed(_upscaled(img, w, h, scale), title, tile_px)
+
+    tiles = [
+        tile(win.rgb, f"1 ortho ({gsd * 100:.1f} cm, {st.window_m:g} m)"),
+        tile(lab, "2 training labels (bootstrap)" if res.info.get("training") != "polygons" else "2 bootstrap labels (polygons used)"),
+        tile(win.prob, "3 classification: P(track)"),
+        tile(win.grey, "4 grey (Canny input)"),
+        tile(win.edges.astype(np.uint8) * 255, f"5 Canny ({st.canny_low}/{st.canny_high})"),
+        tile(win.dilated.astype(np.uint8) * 255, f"6 dilation ({st.dilate_px} px x{st.dilate_iterations})"),
+        _framed(hough, "7 Hough after slope constraint", tile_px),
+        _framed(eq7, "8 eq. 7: lines kept, rail points", tile_px),
+        _framed(final, "9 final rails (left red, right blue, unpaired yellow)", tile_px),
+    ]
+    panel = np.vstack([np.hstack([*tiles[i : i + 3]]) for i in range(0, 9, 3)])
+    ok, data = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+    if not ok:  # pragma: no cover - OpenCV always encodes PNG
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+@dataclass
+class _DebugWindow:
+    """One window of the chain's images (chain resolution) for the debug panel."""
+
+    origin: tuple[int, int]  # full-resolution (col, row) of the window's top-left pixel
+    rgb: NDArray[np.uint8]
+    valid: NDArray[np.bool_]
+    labels: NDArray[np.int8]
+    prob: NDArray[np.uint8]
+    grey: NDArray[np.uint8]
+    edges: NDArray[np.bool_]
+    dilated: NDArray[np.bool_]
+    trace: list[dict[str, Any]]
+
+
+def _debug_window(reader: OrthoReader, res: DetectionResult, st: DetectSettings, centre: NDArray[np.float64], factor: int) -> _DebugWindow:
+    """The chain run on one Hough window around ``centre`` (world), every step's image kept."""
+    info = reader.info
+    gsd = info.gsd_m * factor
     inv = ~info.transform
     col = inv.a * centre[0] + inv.b * centre[1] + inv.c
     row = inv.d * centre[0] + inv.e * centre[1] + inv.f
@@ -763,89 +851,54 @@ def debug_panel(
     rgb_full, valid_full = reader.read(c0, r0, side, side)
     rgb_full, valid_full = rc.fill_small_gaps(rgb_full, valid_full, _gap_px(st, info.gsd_m))
     rgb, valid = _downsample(rgb_full, valid_full, factor)
-    labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, st)
+    params = track_params(st)
+    labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap)
     trace: list[dict[str, Any]] = []
     if res.classifier is not None:
         im = _chain_images(rgb, valid, res.classifier, gsd, st)
         prob, blur, edges, dil = im["prob"], im["grey"], im["edges"], im["dilated"]
-        rc.window_segments(dil, edges, rc.gradient(blur), gsd, st, oriented=st.method != "paper", trace=trace)
+        rc.window_segments(dil, edges, rc.gradient(blur), gsd, params.hough, oriented=st.method != "paper", trace=trace)
     else:
         prob = blur = np.zeros(valid.shape, np.uint8)
         edges = dil = np.zeros(valid.shape, bool)
-    h, w = valid.shape
-    scale = tile_px / max(h, w)
+    return _DebugWindow((c0, r0), rgb, valid, labels, prob, blur, edges, dil, trace)
 
-    def tile(img: NDArray[Any], title: str) -> NDArray[np.uint8]:
-        im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-        im = cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
-        out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
-        out[22 : 22 + im.shape[0], : im.shape[1]] = im
-        cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        return out
 
-    def draw_lines(base: NDArray[np.uint8], lines: NDArray[np.float64], colour: tuple[int, int, int]) -> None:
-        for rho, th in np.asarray(lines, float).reshape(-1, 2):
-            a, b = math.cos(th), math.sin(th)
-            x0, y0 = rho * a * scale, rho * b * scale
-            L = 2 * tile_px
-            p0 = (int(round((x0 - L * b) * 16)), int(round((y0 + L * a) * 16)))
-            p1 = (int(round((x0 + L * b) * 16)), int(round((y0 - L * a) * 16)))
-            cv2.line(base, p0, p1, colour, 1, cv2.LINE_AA, shift=4)
+def _upscaled(img: NDArray[Any], w: int, h: int, scale: float) -> NDArray[np.uint8]:
+    """A window image (grey or RGB) as RGB, enlarged by ``scale`` (nearest neighbour)."""
+    im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
+    return cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
 
-    def big(img: NDArray[Any]) -> NDArray[np.uint8]:
-        im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-        return cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
 
-    lab = np.full((h, w, 3), 128, np.uint8)
-    lab[labels == 0] = (30, 30, 30)
-    lab[labels == 1] = (60, 220, 60)
-    hough = big(dil.astype(np.uint8) * 110)
-    eq7 = big(edges.astype(np.uint8) * 90)
-    for rec in trace:
-        draw_lines(hough, rec["lines"], (255, 60, 60))
-        draw_lines(eq7, rec["thick"], (60, 160, 255))
-        for x, y in rec["points"]:
-            cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
-    final = big(rgb)
-    t = info.transform
-    for k, trk in enumerate(res.tracks):
-        for rail, colour in ((trk.left, (235, 40, 40)), (trk.right, (40, 90, 235))):
-            xy = rail.centre
-            cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
-            rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
-            pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
-            cv2.polylines(final, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
-    for piece in res.unpaired:
-        xy = piece.centre
-        cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
-        rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
-        pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
-        cv2.polylines(final, [pts], False, (250, 220, 0), 1, cv2.LINE_AA, shift=4)
-    del t
+def _framed(img: NDArray[np.uint8], title: str, tile_px: int) -> NDArray[np.uint8]:
+    """A panel tile: the image under a title bar, on white."""
+    out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
+    out[22 : 22 + img.shape[0], : img.shape[1]] = img
+    cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
 
-    def framed(img: NDArray[np.uint8], title: str) -> NDArray[np.uint8]:
-        out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
-        out[22 : 22 + img.shape[0], : img.shape[1]] = img
-        cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        return out
 
-    tiles = [
-        tile(rgb, f"1 ortho ({gsd * 100:.1f} cm, {st.window_m:g} m)"),
-        tile(lab, "2 training labels (bootstrap)" if res.info.get("training") != "polygons" else "2 bootstrap labels (polygons used)"),
-        tile(prob, "3 classification: P(track)"),
-        tile(blur, "4 grey (Canny input)"),
-        tile(edges.astype(np.uint8) * 255, f"5 Canny ({st.canny_low}/{st.canny_high})"),
-        tile(dil.astype(np.uint8) * 255, f"6 dilation ({st.dilate_px} px x{st.dilate_iterations})"),
-        framed(hough, "7 Hough after slope constraint"),
-        framed(eq7, "8 eq. 7: lines kept, rail points"),
-        framed(final, "9 final rails (left red, right blue, unpaired yellow)"),
-    ]
-    rows_img = [np.hstack([*tiles[i : i + 3]]) for i in range(0, 9, 3)]
-    panel = np.vstack(rows_img)
-    ok, data = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-    if not ok:  # pragma: no cover - OpenCV always encodes PNG
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
+def _draw_hough_lines(base: NDArray[np.uint8], lines: NDArray[np.float64], colour: tuple[int, int, int], scale: float, tile_px: int) -> None:
+    """Draw ``(ρ, θ)`` lines (window pixels) across a tile enlarged by ``scale``."""
+    for rho, th in np.asarray(lines, float).reshape(-1, 2):
+        a, b = math.cos(th), math.sin(th)
+        x0, y0 = rho * a * scale, rho * b * scale
+        L = 2 * tile_px
+        p0 = (int(round((x0 - L * b) * 16)), int(round((y0 + L * a) * 16)))
+        p1 = (int(round((x0 + L * b) * 16)), int(round((y0 - L * a) * 16)))
+        cv2.line(base, p0, p1, colour, 1, cv2.LINE_AA, shift=4)
+
+
+def _draw_world_line(
+    base: NDArray[np.uint8], xy: NDArray[np.float64], colour: tuple[int, int, int], inv: Any, origin: tuple[int, int],
+    factor: int, scale: float,
+) -> None:
+    """Draw a world polyline on a window tile (window top-left ``origin`` at full resolution, chain ``factor``, ``scale``)."""
+    c0, r0 = origin
+    cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
+    rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
+    pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
+    cv2.polylines(base, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
 
 
 def _summary(res: DetectionResult, settings: DetectSettings, line_speed_kph: float, source: Path) -> dict[str, Any]:
@@ -877,7 +930,7 @@ def write_outputs(
     """Write rails.gpkg, quicklook.png and detect.json (and with ``debug`` debug.png) into ``out_dir`` (each atomically)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     vec = vectors_of(res)
-    gpkg = write_gpkg(out_dir / "rails.gpkg", _layers(vec), res.crs)
+    gpkg = write_rails_gpkg(out_dir / "rails.gpkg", vec, res.crs)
     png = write_bytes_atomic(out_dir / "quicklook.png", quicklook(reader, vec))
     js = write_json_atomic(out_dir / "detect.json", _summary(res, settings, line_speed_kph, reader.path))
     out = [gpkg, png, js]

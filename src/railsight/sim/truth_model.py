@@ -26,16 +26,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import read_keyframes_csv, write_ply
+from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, read_keyframes_csv, write_ply
+from railsight.io.products.reconstruction import (
+    Georef,
+    ReconstructionSummary,
+    write_georef,
+    write_summary,
+)
 from railsight.project import Project, StageRecord, fingerprint_paths
 from railsight.sim.campaign import world_spec_for
 from railsight.sim.presets import CampaignSpec
 from railsight.sim.world import World
 
 __all__ = ["surface_height", "write_truth_reconstruction"]
-
-#: COLMAP pixel coordinates = OpenCV pixel coordinates + this.
-COLMAP_PIXEL_OFFSET = 0.5
 
 
 def surface_height(world: World, s: NDArray, d: NDArray) -> NDArray[np.float64]:
@@ -140,16 +143,12 @@ def write_truth_reconstruction(
         (tmp / "sparse" / "0").mkdir(parents=True)
         rec.write_binary(str(tmp / "sparse" / "0"))
         write_ply(tmp / "sparse.ply", xyz, np.tile(grey, (len(xyz), 1)), comments=[f"crs {crs}", "truth"])
-        georef = {
-            "crs": crs, "origin": origin.tolist(), "model_coordinates": "local: project CRS minus origin (metres)",
-            "georeferenced_by": "truth",
-        }
-        (tmp / "georef.json").write_text(json.dumps(georef, indent=2) + "\n", encoding="utf-8")
+        write_georef(tmp, Georef(crs=crs, origin=origin.tolist(), georeferenced_by="truth"))
         summary = {
             "registered": len(rows), "total": len(rows), "reprojection_px": 0.0, "gcp_rmse_m": 0.0,
             "checkpoint_rmse_m": 0.0, "seconds": 0.0, "points": n, "georeferenced_by": "truth",
         }
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        write_summary(tmp, ReconstructionSummary(summary))
     manifest = project.manifest()
     root = str(project.root) + "/"
     prints = {k[len(root):] if k.startswith(root) else k: v for k, v in fingerprint_paths([out]).items()}

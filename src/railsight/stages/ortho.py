@@ -99,7 +99,7 @@ from railsight.core.surface import (
 from railsight.core.true_ortho import RailOccluder, View, footprints, mask_feather, render_tile
 from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import read_keyframes_csv
+from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, read_keyframes_csv
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -109,8 +109,6 @@ __all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "ru
 
 #: Nodata value of dsm.tif.
 DSM_NODATA = -9999.0
-#: COLMAP pixel coordinates = OpenCV pixel coordinates + this (see the reconstruct stage).
-COLMAP_PIXEL_OFFSET = 0.5
 
 
 #: The rail tops are smoothed along the line over this length (m): a track's grade changes over hundreds of

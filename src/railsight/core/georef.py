@@ -7,26 +7,37 @@ that float64 keeps sub-millimetre resolution and solvers stay well scaled.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "ClockModel",
+    "CorrectionParams",
     "GcpOutliers",
+    "GcpTie",
+    "GcpTieParams",
+    "GnssCorrections",
     "GnssFit",
     "Similarity",
     "Trajectory",
     "Triangulation",
-    "fit_similarity",
+    "corrected_positions",
+    "fit_corrections",
     "fit_gnss_offsets",
-    "forward_vectors",
+    "fit_similarity",
     "fit_similarity_robust",
+    "forward_vectors",
     "gnss_design",
+    "level_about_track",
+    "project_points",
     "reject_gcp_outliers",
     "right_vectors",
-    "project_points",
+    "tie_to_gcps",
     "triangulate_dlt",
     "triangulate_point",
     "umeyama",
@@ -734,3 +745,199 @@ def fit_gnss_offsets(
     if fv is not None:
         lever[0], lever_sd[0] = p[k], sd[k]
     return GnssFit(p[:nv].copy(), sd[:nv].copy(), np.asarray(lever, dtype=np.float64).copy(), np.asarray(lever_sd).copy(), sigma, rms, prior_rms)
+
+
+def level_about_track(centres: ArrayLike, downs: ArrayLike) -> Similarity:
+    """Rotation about the track axis (through the centroid) that turns the cameras' mean image-down axis to world down.
+
+    Camera centres along a railway are nearly collinear, so a similarity
+    fitted to them leaves the rotation about the track axis undetermined;
+    the camera is mounted without roll, so its image-down axis points down.
+
+    Parameters
+    ----------
+    centres
+        ``(N, 3)`` camera centres.
+    downs
+        ``(N, 3)`` each camera's +y axis (image down) in world coordinates.
+
+    Returns
+    -------
+    Similarity
+        The rotation (scale 1); the identity when the axes are degenerate.
+    """
+    c = np.asarray(centres)
+    centroid = c.mean(axis=0)
+    _, _, vt = np.linalg.svd(c - centroid)
+    axis = vt[0] / np.linalg.norm(vt[0])
+    down = np.mean(np.asarray(downs), axis=0)
+    a = down - axis * (axis @ down)
+    b = np.array([0.0, 0.0, -1.0]) - axis * axis[2] * -1.0
+    if np.linalg.norm(a) < 1e-6 or np.linalg.norm(b) < 1e-6:
+        return Similarity()
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    angle = math.atan2(float(axis @ np.cross(a, b)), float(a @ b))
+    r = Rotation.from_rotvec(axis * angle).as_matrix()
+    return Similarity(1.0, r, centroid - r @ centroid)
+
+
+@dataclass(frozen=True)
+class GcpTieParams:
+    """How GCPs are checked against each other (:func:`reject_gcp_outliers`)."""
+
+    outlier_factor: float = 4.0
+    outlier_min_m: float = 0.25
+
+
+@dataclass(frozen=True)
+class GcpTie:
+    """Result of :func:`tie_to_gcps`: the leave-one-out check and the similarity (None: the inliers are collinear)."""
+
+    outliers: GcpOutliers
+    transform: Similarity | None
+
+
+def tie_to_gcps(model_xyz: ArrayLike, survey_xyz: ArrayLike, params: GcpTieParams) -> GcpTie:
+    """The similarity from triangulated GCPs (model) onto their survey coordinates, outliers left out.
+
+    GCPs are the survey's truth: they are checked only against each other
+    (leave-one-out), never rejected as a set for disagreeing with the GNSS.
+
+    Parameters
+    ----------
+    model_xyz
+        ``(N, 3)`` GCPs triangulated in the model, ``N >= 3``.
+    survey_xyz
+        ``(N, 3)`` their survey coordinates (local metres).
+    params
+        The outlier test's factor and floor.
+    """
+    s_arr, d_arr = np.asarray(model_xyz), np.asarray(survey_xyz)
+    loo = reject_gcp_outliers(s_arr, d_arr, factor=params.outlier_factor, min_m=params.outlier_min_m)
+    try:
+        transform: Similarity | None = umeyama(s_arr[loo.inliers], d_arr[loo.inliers])
+    except ValueError:
+        transform = None
+    return GcpTie(loo, transform)
+
+
+# --------------------------------------------------------------------------- key frames' GNSS corrections
+
+
+@dataclass(frozen=True)
+class ClockModel:
+    """How the key frames' GNSS positions depend on the clock offset and the lever arm.
+
+    Attributes
+    ----------
+    video
+        ``(N,)`` video index of each key frame.
+    times
+        ``(N,)`` video time of each key frame (s).
+    trajectories
+        Per video, the GNSS camera trajectory as ingest placed it.
+    right, forward
+        ``(N, 3)`` body right and forward vectors of each key frame.
+    estimate_lever
+        Whether the lever arm's parts are unknowns (ingest applied none).
+    """
+
+    video: NDArray[np.int64]
+    times: Array
+    trajectories: list[Trajectory]
+    right: Array
+    forward: Array
+    estimate_lever: bool
+
+
+@dataclass(frozen=True)
+class CorrectionParams:
+    """Priors of :func:`fit_corrections`: the lever arm's sigma (m) and the floor of the fitted GNSS sigma (m)."""
+
+    lever_arm_sigma_m: float = 5.0
+    gnss_sigma_min_m: float = 0.005
+
+
+@dataclass
+class GnssCorrections:
+    """The GNSS corrections fitted to GCP-tied cameras: clock per video, then (lever arm unknown) right, up, forward.
+
+    ``params`` and ``sigma`` in the order of :func:`gnss_design`;
+    ``prior_sigma`` their priors; ``gnss_sigma_m`` the fitted GNSS sigma;
+    ``rms_m`` and ``prior_rms_m`` the cameras' RMS from the corrected and
+    the uncorrected GNSS positions.
+    """
+
+    params: Array
+    sigma: Array
+    prior_sigma: Array
+    gnss_sigma_m: float
+    rms_m: float
+    prior_rms_m: float
+    n_videos: int
+
+
+def fit_corrections(
+    centres: ArrayLike, keyframes: ArrayLike, clock: ClockModel, clock_sigma_s: list[float], params: CorrectionParams
+) -> GnssCorrections:
+    """Fit the clock offsets, the lever arm (when unknown) and the GNSS sigma to the cameras as the GCPs placed them.
+
+    Parameters
+    ----------
+    centres
+        ``(M, 3)`` camera centres (local metres).
+    keyframes
+        ``(M,)`` their key-frame indices into ``clock``.
+    clock
+        The key frames' clock model.
+    clock_sigma_s
+        Per video the prior sigma of ingest's offset (s; 0: none stated).
+    params
+        The lever arm's prior and the GNSS sigma's floor.
+    """
+    ii = np.asarray(keyframes, dtype=np.int64)
+    # A prior without a stated sigma (a hand-set offset) is held loosely: 1 s.
+    prior = np.asarray([sg if sg > 0 else 1.0 for sg in clock_sigma_s], dtype=np.float64)
+    fit = fit_gnss_offsets(
+        np.asarray(centres), clock.times[ii], clock.video[ii], clock.trajectories, prior,
+        right=clock.right[ii] if clock.estimate_lever else None,
+        # The forward part too: at a varying speed it is no clock shift (8 m at +-8 % speed: 0.6 m).
+        forward=clock.forward[ii] if clock.estimate_lever else None, lever_sigma_m=params.lever_arm_sigma_m,
+        min_sigma_m=params.gnss_sigma_min_m,
+    )
+    nv = len(clock.trajectories)
+    if clock.estimate_lever:
+        # Parameter order of gnss_design: clocks, right, up, forward.
+        values = np.concatenate([fit.clock_s, fit.lever_m[[1, 2, 0]]])
+        sigma = np.concatenate([fit.clock_sigma_s, fit.lever_sigma_m[[1, 2, 0]]])
+        prior_all = np.concatenate([prior, [params.lever_arm_sigma_m] * 3])
+    else:
+        values, sigma, prior_all = fit.clock_s.copy(), fit.clock_sigma_s.copy(), prior
+    return GnssCorrections(values, sigma, prior_all, fit.gnss_sigma_m, fit.rms_m, fit.prior_rms_m, nv)
+
+
+def corrected_positions(clock: ClockModel, keyframes: NDArray[np.int64], params: Array) -> tuple[Array, Array]:
+    """GNSS camera positions of key frames ``keyframes`` under the corrections ``params``, and the design matrix there.
+
+    Returns
+    -------
+    positions
+        ``(K, 3)`` local metres.
+    design
+        ``(K, 3, P)`` :func:`gnss_design` at those positions.
+    """
+    kf = keyframes
+    nv = len(clock.trajectories)
+    pos = np.zeros((len(kf), 3))
+    vel = np.zeros((len(kf), 3))
+    vid = clock.video[kf]
+    for v, tr in enumerate(clock.trajectories):
+        m = vid == v
+        if m.any():
+            pos[m], vel[m] = tr.at(clock.times[kf][m] + params[v])
+    right = clock.right[kf] if clock.estimate_lever else None
+    forward = clock.forward[kf] if clock.estimate_lever else None
+    if right is not None and forward is not None:
+        pos = pos + params[nv] * right + params[nv + 2] * forward
+        pos[:, 2] += params[nv + 1]
+    return pos, gnss_design(vel, vid, nv, right, forward)

@@ -78,26 +78,40 @@ import numpy as np
 from numpy.typing import NDArray
 
 from railsight.config import ReconstructSettings, Settings
-from railsight.core.georef import Similarity, fit_similarity_robust, triangulate_point, within_track_span
+from railsight.core.georef import (
+    ClockModel,
+    CorrectionParams,
+    GcpTieParams,
+    GnssCorrections,
+    Similarity,
+    corrected_positions,
+    fit_corrections,
+    fit_similarity_robust,
+    level_about_track,
+    tie_to_gcps,
+    triangulate_point,
+    within_track_span,
+)
 from railsight.core.timesync import GCP_PENDING
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import read_keyframes_csv, write_ply
+from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, read_keyframes_csv, write_ply
+from railsight.io.products.reconstruction import (
+    CHECKPOINT_COLUMNS,
+    CheckpointRow,
+    Georef,
+    ReconstructionSummary,
+    write_checkpoints,
+    write_georef,
+    write_summary,
+)
 from railsight.io.table import csv_text
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHECKPOINT_COLUMNS", "STAGE", "ReconstructInputs", "read_inputs", "run"]
-
-CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh", "inside")
-
-# COLMAP pixel coordinates = OpenCV pixel coordinates + 0.5 (COLMAP's first pixel
-# centre is at (0.5, 0.5)).  Measured on the 10 km/h campaign: with the shift the
-# GCP reprojections after the adjustment fall from 1.1 to 0.8 px.
-COLMAP_PIXEL_OFFSET = 0.5
-
+__all__ = ["STAGE", "ReconstructInputs", "read_inputs", "run"]
 
 # --------------------------------------------------------------------------- inputs
 
@@ -187,6 +201,11 @@ class _Timing:
     def clock_pending(self) -> bool:
         """Ingest found no clock source: its offset is provisional until fitted to the GCPs."""
         return GCP_PENDING in self.prior_source
+
+    @property
+    def clock(self) -> ClockModel:
+        """The key frames' clock model for :mod:`railsight.core.georef`."""
+        return ClockModel(self.video, self.times, self.trajectories, self.right, self.forward, self.estimate_lever)
 
 
 def _read_timing(project: Project, kfs: _KeyFrames) -> _Timing | None:
@@ -430,28 +449,14 @@ def _align_to_gnss(rec: Any, kfs: _KeyFrames, cfg: ReconstructSettings) -> tuple
 
 
 def _level_about_track(rec: Any) -> Similarity:
-    """Rotation about the track axis (through the centroid) that turns the cameras' mean image-down axis to world down."""
+    """Rotation about the track axis that turns the cameras' mean image-down axis to world down (:func:`~railsight.core.georef.level_about_track`)."""
     centres, downs = [], []
     for img in rec.images.values():
         if img.has_pose:
             m = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
             centres.append(np.asarray(img.projection_center(), dtype=np.float64))
             downs.append(m[1, :3])  # the camera's +y axis (image down) in world coordinates
-    c = np.asarray(centres)
-    centroid = c.mean(axis=0)
-    _, _, vt = np.linalg.svd(c - centroid)
-    axis = vt[0] / np.linalg.norm(vt[0])
-    down = np.mean(downs, axis=0)
-    a = down - axis * (axis @ down)
-    b = np.array([0.0, 0.0, -1.0]) - axis * axis[2] * -1.0
-    if np.linalg.norm(a) < 1e-6 or np.linalg.norm(b) < 1e-6:
-        return Similarity()
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    angle = math.atan2(float(axis @ np.cross(a, b)), float(a @ b))
-    from scipy.spatial.transform import Rotation
-
-    r = Rotation.from_rotvec(axis * angle).as_matrix()
-    return Similarity(1.0, r, centroid - r @ centroid)
+    return level_about_track(centres, downs)
 
 
 # --------------------------------------------------------------------------- ground control
@@ -588,7 +593,7 @@ def _triangulate(models: list[Any], obs: list[_Obs], max_px: float) -> tuple[NDA
 
 def _gcp_bundle_adjustment(
     models: list[Any], control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], kfs: _KeyFrames, cfg: ReconstructSettings,
-    estimate_shift: bool = True, timing: _Timing | None = None, corr: _Corrections | None = None,
+    estimate_shift: bool = True, timing: _Timing | None = None, corr: GnssCorrections | None = None,
 ) -> dict[str, Any]:
     """Adjust each model with the GCPs as fixed control, GNSS centres as priors; write poses and points back.
 
@@ -629,7 +634,7 @@ def _gcp_bundle_adjustment(
             # prior moves along the trajectory by velocity x dt.  They start from the fit to
             # the GCP-tied cameras; their priors stay ingest's (a correction of 0 +- sigma).
             kf = np.asarray([index[rec.images[i].name] for i in image_ids], dtype=np.int64)
-            gnss, design = _corrected_gnss(timing, kf, corr.params)
+            gnss, design = corrected_positions(timing.clock, kf, corr.params)
             p_prior, p_sigma = -corr.params, corr.prior_sigma
             p_start = np.zeros_like(corr.params)  # from the fit, not from ingest's (possibly seconds off) clock
             sigma_m = corr.gnss_sigma_m  # fitted to the GCPs, not assumed
@@ -700,82 +705,46 @@ def _gcp_bundle_adjustment(
     return report
 
 
-@dataclass
-class _Corrections:
-    """The GNSS corrections fitted to the GCP-tied cameras: clock per video, then (lever arm unknown) right, up."""
-
-    params: NDArray[np.float64]
-    sigma: NDArray[np.float64]
-    prior_sigma: NDArray[np.float64]
-    gnss_sigma_m: float
-    rms_m: float
-    prior_rms_m: float
-    n_videos: int
-
-    def to_dict(self, timing: _Timing) -> dict[str, Any]:
-        """georef.json's account: per video the final offset, its sigma, its source and the prior."""
-        clocks = [
-            {
-                "clock_offset_s": timing.prior_s[v] + float(self.params[v]),
-                "clock_sigma_s": _num(float(self.sigma[v])),
-                "clock_source": "gcp_adjustment",
-                "clock_correction_s": round(float(self.params[v]), 5),
-                "clock_prior_s": timing.prior_s[v],
-                "clock_prior_sigma_s": timing.prior_sigma_s[v],
-                "clock_prior_source": timing.prior_source[v],
-            }
-            for v in range(self.n_videos)
-        ]
-        out: dict[str, Any] = {
-            "clocks": clocks, "gnss_sigma_m": _num(self.gnss_sigma_m), "gnss_rms_m": _num(self.rms_m),
-            "gnss_rms_uncorrected_m": _num(self.prior_rms_m), "lever_arm_source": timing.lever_source,
-            "lever_arm_applied_m": timing.lever_arm_m,
+def _corrections_account(corr: GnssCorrections, timing: _Timing) -> dict[str, Any]:
+    """georef.json's account of the corrections: per video the final offset, its sigma, its source and the prior."""
+    clocks = [
+        {
+            "clock_offset_s": timing.prior_s[v] + float(corr.params[v]),
+            "clock_sigma_s": _num(float(corr.sigma[v])),
+            "clock_source": "gcp_adjustment",
+            "clock_correction_s": round(float(corr.params[v]), 5),
+            "clock_prior_s": timing.prior_s[v],
+            "clock_prior_sigma_s": timing.prior_sigma_s[v],
+            "clock_prior_source": timing.prior_source[v],
         }
-        if timing.estimate_lever:
-            k = self.n_videos
-            out["lever_arm_estimate_m"] = {
-                "right": round(float(self.params[k]), 4), "up": round(float(self.params[k + 1]), 4),
-                "forward": round(float(self.params[k + 2]), 4),
-                "right_sigma": _num(float(self.sigma[k])), "up_sigma": _num(float(self.sigma[k + 1])),
-                "forward_sigma": _num(float(self.sigma[k + 2])),
-                "note": "added to the arm applied by ingest; the forward part separates from the clock only where the speed varies",
-            }
-        return out
+        for v in range(corr.n_videos)
+    ]
+    out: dict[str, Any] = {
+        "clocks": clocks, "gnss_sigma_m": _num(corr.gnss_sigma_m), "gnss_rms_m": _num(corr.rms_m),
+        "gnss_rms_uncorrected_m": _num(corr.prior_rms_m), "lever_arm_source": timing.lever_source,
+        "lever_arm_applied_m": timing.lever_arm_m,
+    }
+    if timing.estimate_lever:
+        k = corr.n_videos
+        out["lever_arm_estimate_m"] = {
+            "right": round(float(corr.params[k]), 4), "up": round(float(corr.params[k + 1]), 4),
+            "forward": round(float(corr.params[k + 2]), 4),
+            "right_sigma": _num(float(corr.sigma[k])), "up_sigma": _num(float(corr.sigma[k + 1])),
+            "forward_sigma": _num(float(corr.sigma[k + 2])),
+            "note": "added to the arm applied by ingest; the forward part separates from the clock only where the speed varies",
+        }
+    return out
 
 
-def _clock_prior_sigma(timing: _Timing) -> NDArray[np.float64]:
-    # A prior without a stated sigma (a hand-set offset) is held loosely: 1 s.
-    return np.asarray([sg if sg > 0 else 1.0 for sg in timing.prior_sigma_s], dtype=np.float64)
-
-
-def _fit_corrections(models: list[Any], kfs: _KeyFrames, timing: _Timing, cfg: ReconstructSettings) -> _Corrections:
+def _fit_corrections(models: list[Any], kfs: _KeyFrames, timing: _Timing, params: CorrectionParams) -> GnssCorrections:
     """Fit the clock offsets, the lever arm (when unknown) and the GNSS sigma to the cameras as the GCPs placed them."""
-    from railsight.core.georef import fit_gnss_offsets
-
     index = {n: i for i, n in enumerate(kfs.names)}
     idx, centres = [], []
     for rec in models:
         for name, c in _centres(rec).items():
             idx.append(index[name])
             centres.append(c)
-    ii = np.asarray(idx, dtype=np.int64)
-    prior = _clock_prior_sigma(timing)
-    fit = fit_gnss_offsets(
-        np.asarray(centres), timing.times[ii], timing.video[ii], timing.trajectories, prior,
-        right=timing.right[ii] if timing.estimate_lever else None,
-        # The forward part too: at a varying speed it is no clock shift (8 m at +-8 % speed: 0.6 m).
-        forward=timing.forward[ii] if timing.estimate_lever else None, lever_sigma_m=cfg.lever_arm_sigma_m,
-        min_sigma_m=cfg.gnss_sigma_min_m,
-    )
-    nv = len(timing.trajectories)
-    if timing.estimate_lever:
-        # Parameter order of core.georef.gnss_design: clocks, right, up, forward.
-        params = np.concatenate([fit.clock_s, fit.lever_m[[1, 2, 0]]])
-        sigma = np.concatenate([fit.clock_sigma_s, fit.lever_sigma_m[[1, 2, 0]]])
-        prior_all = np.concatenate([prior, [cfg.lever_arm_sigma_m] * 3])
-    else:
-        params, sigma, prior_all = fit.clock_s.copy(), fit.clock_sigma_s.copy(), prior
-    return _Corrections(params, sigma, prior_all, fit.gnss_sigma_m, fit.rms_m, fit.prior_rms_m, nv)
+    return fit_corrections(centres, idx, timing.clock, timing.prior_sigma_s, params)
 
 
 def _lever_unknown(why: str) -> ProcessingError:
@@ -794,7 +763,7 @@ def _clock_unknown(why: str) -> ProcessingError:
     )
 
 
-def _check_agreement(corr: _Corrections, timing: _Timing, cfg: ReconstructSettings) -> None:
+def _check_agreement(corr: GnssCorrections, timing: _Timing, cfg: ReconstructSettings) -> None:
     """Stop when the GCP-tied cameras sit metres from their corrected GNSS positions: such a result must never look finished."""
     if corr.rms_m > cfg.gcp_gnss_max_rms_m:
         raise ProcessingError(
@@ -803,26 +772,6 @@ def _check_agreement(corr: _Corrections, timing: _Timing, cfg: ReconstructSettin
             hint="check the survey's CRS and GCP ids, which GNSS log goes with the video, and inputs.lever_arm_m; set ingest.clock_offset_s "
             f"if the sync is far off (reconstruct.gcp_gnss_max_rms_m, now {cfg.gcp_gnss_max_rms_m:g} m, only for a GNSS known to be this poor)",
         )
-
-
-def _corrected_gnss(timing: _Timing, kf: NDArray[np.int64], params: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """GNSS camera positions of key frames ``kf`` under the corrections, and the design matrix of the corrections there."""
-    from railsight.core.georef import gnss_design
-
-    nv = len(timing.trajectories)
-    pos = np.zeros((len(kf), 3))
-    vel = np.zeros((len(kf), 3))
-    vid = timing.video[kf]
-    for v, tr in enumerate(timing.trajectories):
-        m = vid == v
-        if m.any():
-            pos[m], vel[m] = tr.at(timing.times[kf][m] + params[v])
-    right = timing.right[kf] if timing.estimate_lever else None
-    forward = timing.forward[kf] if timing.estimate_lever else None
-    if right is not None and forward is not None:
-        pos = pos + params[nv] * right + params[nv + 2] * forward
-        pos[:, 2] += params[nv + 1]
-    return pos, gnss_design(vel, vid, nv, right, forward)
 
 
 def _refine_points_only(rec: Any, cfg: ReconstructSettings) -> None:
@@ -855,7 +804,7 @@ _CLOCK_KEYS = (
 )
 
 
-def _clock_account(timing: _Timing | None, corr: _Corrections | None) -> dict[str, Any]:
+def _clock_account(timing: _Timing | None, corr: GnssCorrections | None) -> dict[str, Any]:
     """The final clock offset (first video; ``clocks``: every video), its sigma and source, the lever arm and GNSS sigma."""
     if timing is None:
         return {}
@@ -867,7 +816,7 @@ def _clock_account(timing: _Timing | None, corr: _Corrections | None) -> dict[st
             for v in range(len(timing.trajectories))
         ]
         return {**clocks[0], "clocks": clocks, "lever_arm_source": timing.lever_source}
-    acc = corr.to_dict(timing)
+    acc = _corrections_account(corr, timing)
     first = {k: v for k, v in acc["clocks"][0].items() if k != "clock_correction_s"}
     return {**first, **acc}
 
@@ -923,6 +872,365 @@ def read_inputs(project: Project, settings: Settings) -> ReconstructInputs:
     return ReconstructInputs(kfs, ctl, odm, warnings)
 
 
+@dataclass(frozen=True)
+class _CoreParams:
+    """The parameters of the core algorithms, built from ``settings.reconstruct`` in one place (:func:`_core_params`)."""
+
+    gcp_tie: GcpTieParams
+    corrections: CorrectionParams
+
+
+def _core_params(cfg: ReconstructSettings) -> _CoreParams:
+    return _CoreParams(
+        gcp_tie=GcpTieParams(outlier_factor=cfg.gcp_outlier_factor, outlier_min_m=cfg.gcp_ransac_m),
+        corrections=CorrectionParams(lever_arm_sigma_m=cfg.lever_arm_sigma_m, gnss_sigma_min_m=cfg.gnss_sigma_min_m),
+    )
+
+
+@dataclass
+class _Mapped:
+    """The models of the mapping step (largest first), the initial pair it started from, and how long it took."""
+
+    models: list[Any]
+    init: tuple[int, int, dict[str, Any]] | None
+    matching_s: float
+    mapping_s: float
+
+
+@dataclass
+class _Observed:
+    """Control points (survey and ODM, local coordinates), their kinds and their observations in the models."""
+
+    local: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    kind: dict[str, str] = field(default_factory=dict)
+    obs: dict[str, list[_Obs]] = field(default_factory=dict)
+
+
+@dataclass
+class _GroundControl:
+    """The ground-control step's outcome: georef.json's ``gcp`` report, the GNSS corrections, the residuals."""
+
+    report: dict[str, Any] = field(
+        default_factory=lambda: {"detected": {}, "similarity": None, "residuals": {}, "bundle_adjustment": None, "rejected": []}
+    )
+    corrections: GnssCorrections | None = None
+    check_rows: list[CheckpointRow] = field(default_factory=list)
+    gcp_rmse: float = math.nan
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _require_control_for_unknowns(timing: _Timing | None, checked: ReconstructInputs) -> None:
+    """An unknown lever arm or a provisional clock needs GCPs: say so before minutes of mapping."""
+    no_control = checked.control is None and not checked.gcp_list
+    if timing is not None and timing.estimate_lever and no_control:
+        raise _lever_unknown("the project has no GCPs (inputs.gcps)")
+    if timing is not None and timing.clock_pending and no_control:
+        raise _clock_unknown("the project has no GCPs (inputs.gcps)")
+
+
+def _features_matches_and_map(work: Path, kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress: Progress) -> _Mapped:
+    """Steps 1-3: features, matches, the initial pair and incremental mapping."""
+    db_path = work / "database.db"
+    progress.start(None, "features and matching")
+    t0 = time.time()
+    _features_and_matches(db_path, kf_dir, kfs, cfg, work)
+    t_match = time.time() - t0
+    progress.start(None, "incremental mapping")
+    t0 = time.time()
+    init = _initial_pair(db_path, kfs, cfg)
+    models = _map(db_path, kf_dir, work / "mapper", cfg, init[:2] if init else None)
+    t_map = time.time() - t0
+    if not models:
+        raise ProcessingError(
+            f"no model could be built from the {len(kfs.names)} key frames (too few matches between them)",
+            hint="check the key-frame overlap (keyframes.overlap) and the masks",
+        )
+    return _Mapped(models, init, t_match, t_map)
+
+
+def _align_models_to_gnss(models: list[Any], kfs: _KeyFrames, cfg: ReconstructSettings, warnings: list[str]) -> list[dict[str, Any]]:
+    """Step 4: each model onto its GNSS positions, levelled about the track; georef.json's ``gnss_alignment``."""
+    gnss_fits = []
+    for rec in models:
+        t, rms = _align_to_gnss(rec, kfs, cfg)
+        gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": _num(rms), "registered": rec.num_reg_images()})
+        if not (rms <= max(10 * cfg.prior_sigma_m, 0.5)):
+            warnings.append(
+                f"a model of {rec.num_reg_images()} key frames departs from its GNSS positions by {rms:.2f} m RMS: "
+                "its geometry is probably wrong (check the key-frame overlap and reconstruct.init_* settings)"
+            )
+    return gnss_fits
+
+
+def _registration(models: list[Any], kfs: _KeyFrames, warnings: list[str]) -> tuple[list[str], list[str]]:
+    """The registered and the unregistered key frames, warning of partial models and of frames left out."""
+    registered = sorted({img.name for rec in models for img in rec.images.values() if img.has_pose})
+    unregistered = [n for n in kfs.names if n not in set(registered)]
+    if len(models) > 1:
+        warnings.append(
+            f"{len(models)} partial models (sizes {', '.join(str(r.num_reg_images()) for r in models)}); "
+            "each is tied to the GNSS track in the same local frame and written as sparse/<i>"
+        )
+    if unregistered:
+        warnings.append(f"{len(unregistered)} of {len(kfs.names)} key frames not registered: " + ", ".join(unregistered[:10]))
+    return registered, unregistered
+
+
+def _observe_control(
+    models: list[Any], kf_dir: Path, checked: ReconstructInputs, settings: Settings, progress: Progress, report: dict[str, Any]
+) -> _Observed:
+    """Step 5a: ArUco targets detected in the registered key frames and ODM observations, per control point."""
+    seen = _Observed()
+    if checked.control is not None:
+        seen.local.update(checked.control.local)
+        seen.kind.update(checked.control.kind)
+    name_to_obs = {img.name: (m, img.image_id) for m, rec in enumerate(models) for img in rec.images.values() if img.has_pose}
+    for gid, o in _detect_targets(kf_dir, models, settings, progress):
+        if gid in seen.local:
+            seen.obs.setdefault(gid, []).append(o)
+    for gid, image, uv, local in checked.gcp_list:
+        if image not in name_to_obs:
+            continue
+        seen.local.setdefault(gid, local)
+        seen.kind.setdefault(gid, "gcp")
+        m, iid = name_to_obs[image]
+        seen.obs.setdefault(gid, []).append(_Obs(m, iid, image, uv, "gcp_list"))
+    report["detected"] = {gid: len(v) for gid, v in sorted(seen.obs.items())}
+    return seen
+
+
+def _tie_models_to_gcps(
+    models: list[Any], kfs: _KeyFrames, seen: _Observed, has_survey: bool, cfg: ReconstructSettings, params: GcpTieParams,
+    report: dict[str, Any], warnings: list[str],
+) -> list[str]:
+    """Step 5b: the similarity of the models onto the triangulated GCPs (leave-one-out outliers out); the GCPs used."""
+    src, dst, used = [], [], []
+    for gid in (g for g in seen.local if seen.kind.get(g) == "gcp"):
+        xyz, _rms_px, _n = _triangulate(models, seen.obs.get(gid, []), cfg.gcp_max_reproj_px)
+        if xyz is not None:
+            src.append(xyz)
+            dst.append(seen.local[gid])
+            used.append(gid)
+    inlier_ids: list[str] = list(used)
+    if len(used) >= 3:
+        tie = tie_to_gcps(src, dst, params)
+        loo = tie.outliers
+        outliers = [used[i] for i, _ in loo.rejected]
+        for i, r_m in loo.rejected:
+            warnings.append(
+                f"GCP {used[i]} disagrees with the other GCPs by {r_m:.3f} m (leave-one-out; they agree to {loo.scale:.3f} m) "
+                "and was left out: check its survey coordinates and its target id"
+            )
+        if tie.transform is None:
+            warnings.append("the triangulated GCPs are collinear; the model keeps its GNSS georeferencing")
+        else:
+            sim = _to_sim3d(tie.transform)
+            for rec in models:
+                rec.transform(sim)
+            kfs.tied = _tied_track(models, kfs)
+            inlier_ids = [g for g, ok in zip(used, loo.inliers) if ok]
+            report["similarity"] = {
+                **tie.transform.to_dict(), "inliers": inlier_ids, "outliers": outliers,
+                "leave_one_out_m": {g: _num(r) for g, r in zip(used, loo.loo_residuals)},
+            }
+        report["rejected"] = [{"id": used[i], "leave_one_out_m": round(r_m, 4), "others_agree_m": _num(loo.scale)} for i, r_m in loo.rejected]
+    elif has_survey:
+        warnings.append(f"only {len(used)} GCP(s) seen in two or more registered key frames: no GCP similarity, the GNSS georeferencing stays")
+    return inlier_ids
+
+
+def _fit_clock_to_gcps(
+    models: list[Any], kfs: _KeyFrames, timing: _Timing | None, inside_gcps: int, cfg: ReconstructSettings, params: _CoreParams,
+    report: dict[str, Any],
+) -> GnssCorrections | None:
+    """Step 5c: the clock, the lever arm and the GNSS weight fitted to the GCP-tied cameras, when the GCPs allow it."""
+    # The clock, the lever arm and the GNSS weight are fitted to the GCPs when the GCPs
+    # define the datum where the train drove (on the demo, 2 such GCPs and one far
+    # ahead gave a 7 cm wrong shift).
+    fit_ok = (
+        timing is not None and cfg.gnss_shift_min_gcps > 0 and report["similarity"] is not None
+        and inside_gcps >= cfg.gnss_shift_min_gcps
+    )
+    if timing is not None and timing.estimate_lever and not (fit_ok and inside_gcps >= 3):
+        raise _lever_unknown(f"only {inside_gcps} GCP(s) along the driven track tie the model")
+    if timing is not None and timing.clock_pending and not fit_ok:
+        raise _clock_unknown(f"only {inside_gcps} GCP(s) along the driven track tie the model")
+    if not fit_ok or timing is None:
+        return None
+    corr = _fit_corrections(models, kfs, timing, params.corrections)
+    report["gnss_prefit"] = _corrections_account(corr, timing)
+    _check_agreement(corr, timing, cfg)  # no adjustment mends metres
+    return corr
+
+
+def _adjust_with_gcps(
+    models: list[Any], kfs: _KeyFrames, seen: _Observed, inlier_ids: list[str], inside_gcps: int, timing: _Timing | None,
+    cfg: ReconstructSettings, params: _CoreParams, control: _GroundControl, progress: Progress, warnings: list[str],
+) -> None:
+    """Step 5d: the bundle adjustment with the GCPs fixed; the corrections it refines replace ``control.corrections``."""
+    report, corr = control.report, control.corrections
+    progress.start(None, "bundle adjustment with GCPs")
+    t_ba = time.time()
+    shift_ok = cfg.gnss_shift_min_gcps > 0 and report["similarity"] is not None and inside_gcps >= cfg.gnss_shift_min_gcps
+    report["gnss_shift_estimated"] = shift_ok
+    report["bundle_adjustment"] = _gcp_bundle_adjustment(
+        models, {g: seen.local[g] for g in inlier_ids}, seen.obs, kfs, cfg, estimate_shift=shift_ok,
+        timing=timing, corr=corr,
+    )
+    if corr is not None and timing is not None:
+        # The adjustment refined the corrections (of the largest model, which is listed first).
+        delta = next((r.get("corrections_delta") for r in report["bundle_adjustment"].values() if "corrections_delta" in r), None)
+        if delta is not None:
+            adjusted = corr.params + np.asarray(delta)
+            # The sigmas: the same fit on the adjusted cameras (which the priors pulled
+            # towards the GNSS, so its GNSS sigma would read low: the fitted one stays).
+            final = _fit_corrections(models, kfs, timing, params.corrections)
+            report["corrections_refit"] = [round(float(v), 5) for v in final.params]
+            control.corrections = GnssCorrections(
+                adjusted, final.sigma, corr.prior_sigma, corr.gnss_sigma_m, final.rms_m, corr.prior_rms_m, corr.n_videos
+            )
+    control.timings["gcp_adjustment_s"] = round(time.time() - t_ba, 3)
+    for m, rep in report["bundle_adjustment"].items():
+        if "skipped" in rep:
+            warnings.append(f"GCP bundle adjustment of model {m} skipped: {rep['skipped']}")
+
+
+def _control_residuals(models: list[Any], kfs: _KeyFrames, seen: _Observed, inlier_ids: list[str], cfg: ReconstructSettings, control: _GroundControl) -> None:
+    """Step 6: GCPs and check points re-triangulated in the final model and compared to the survey.
+
+    As for check points, the GCP RMSE is over those the train drove past: one
+    ahead of the last key frame is triangulated from a few distant, nearly
+    collinear views.
+    """
+    res = []
+    for gid in inlier_ids:
+        xyz, rms_px, n = _triangulate(models, seen.obs.get(gid, []), cfg.gcp_max_reproj_px)
+        if xyz is not None:
+            d = xyz - seen.local[gid]
+            inside = kfs.drove_past(seen.local[gid])
+            if inside:
+                res.append(d)
+            control.report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px), "inside": inside}
+    control.gcp_rmse = _rms(np.asarray(res)) if res else math.nan
+    for gid in sorted(g for g in seen.local if seen.kind.get(g) == "check"):
+        xyz, rms_px, n = _triangulate(models, seen.obs.get(gid, []), cfg.gcp_max_reproj_px)
+        if xyz is not None:
+            d = xyz - seen.local[gid]
+            inside = kfs.drove_past(seen.local[gid])
+            control.check_rows.append(CheckpointRow(gid, float(d[0]), float(d[1]), float(d[2]), inside))
+
+
+def _ground_control(
+    models: list[Any], kfs: _KeyFrames, kf_dir: Path, checked: ReconstructInputs, timing: _Timing | None, settings: Settings,
+    params: _CoreParams, progress: Progress, warnings: list[str],
+) -> _GroundControl:
+    """Step 5-6: tie the models to the GCPs, fit the GNSS corrections, adjust, and measure GCPs and check points."""
+    cfg = settings.reconstruct
+    control = _GroundControl()
+    if checked.control is None and not checked.gcp_list:
+        return control
+    t0 = time.time()
+    seen = _observe_control(models, kf_dir, checked, settings, progress, control.report)
+    inlier_ids = _tie_models_to_gcps(models, kfs, seen, checked.control is not None, cfg, params.gcp_tie, control.report, warnings)
+    inside_gcps = sum(kfs.drove_past(seen.local[g]) for g in inlier_ids)
+    control.corrections = _fit_clock_to_gcps(models, kfs, timing, inside_gcps, cfg, params, control.report)
+    # One GCP already helps: the GNSS priors in the adjustment fix the datum, the GCPs correct it locally.
+    # Check points never enter: inlier_ids holds only kind "gcp".
+    if cfg.gcp_bundle_adjustment and inlier_ids:
+        _adjust_with_gcps(models, kfs, seen, inlier_ids, inside_gcps, timing, cfg, params, control, progress, warnings)
+    _control_residuals(models, kfs, seen, inlier_ids, cfg, control)
+    control.report["seconds"] = round(time.time() - t0, 3)
+    if control.corrections is not None and timing is not None:
+        _check_agreement(control.corrections, timing, cfg)
+    return control
+
+
+def _write_models(tmp: Path, models: list[Any], kfs: _KeyFrames, crs: str) -> None:
+    """``sparse/<i>`` (COLMAP binary, local coordinates) and ``sparse.ply`` (all points, absolute coordinates)."""
+    sparse = tmp / "sparse"
+    for m, rec in enumerate(models):
+        d = sparse / str(m)
+        d.mkdir(parents=True)
+        rec.write_binary(str(d))
+    xyz_all, rgb_all = [], []
+    for rec in models:
+        for p in rec.points3D.values():
+            xyz_all.append(p.xyz)
+            rgb_all.append(p.color)
+    xyz_abs = (np.asarray(xyz_all, dtype=np.float64).reshape(-1, 3) + kfs.origin) if xyz_all else np.zeros((0, 3))
+    write_ply(tmp / "sparse.ply", xyz_abs, np.asarray(rgb_all, dtype=np.uint8).reshape(-1, 3),
+              comments=[f"crs {crs}", "coordinates absolute (origin already added)"])
+
+
+def _gnss_residuals(models: list[Any], kfs: _KeyFrames) -> NDArray[np.float64]:
+    """The registered camera centres minus their (uncorrected) GNSS positions."""
+    gnss_res = []
+    index = {n: i for i, n in enumerate(kfs.names)}
+    for rec in models:
+        for name, c in _centres(rec).items():
+            p = kfs.local[index[name]]
+            if np.all(np.isfinite(p)):
+                gnss_res.append(c - p)
+    return np.asarray(gnss_res)
+
+
+def _georef(settings: Settings, kfs: _KeyFrames, gnss_fits: list[dict[str, Any]], control: _GroundControl, timing: _Timing | None) -> Georef:
+    report = control.report
+    return Georef(
+        crs=settings.project.crs,
+        origin=kfs.origin.tolist(),
+        adjustment={
+            "gnss_alignment": gnss_fits,
+            "gcp": report,
+            "transform": report["similarity"] or (gnss_fits[0]["transform"] if gnss_fits else None),
+            "residuals": report["residuals"],
+        },
+        georeferenced_by=_georeferenced_by(report),
+        clock=_clock_account(timing, control.corrections),
+    )
+
+
+def _summary(
+    models: list[Any], kfs: _KeyFrames, registered: list[str], georef: Georef, control: _GroundControl, mapped: _Mapped, seconds: float
+) -> ReconstructionSummary:
+    """summary.json's figures (DESIGN.md's keys first)."""
+    reproj = [rec.compute_mean_reprojection_error() for rec in models]
+    weights = [rec.compute_num_observations() for rec in models]
+    reprojection_px = float(np.average(reproj, weights=weights)) if sum(weights) else math.nan
+    gnss_res = _gnss_residuals(models, kfs)
+    # The accuracy of the mapped corridor: check points the train drove past.
+    # Those ahead of the last key frame (seen only from afar) are listed apart.
+    inside_rows = [(r.dE, r.dN, r.dh) for r in control.check_rows if r.inside]
+    outside_rows = [(r.dE, r.dN, r.dh) for r in control.check_rows if not r.inside]
+    check_rmse = _rms(np.asarray(inside_rows)) if inside_rows else math.nan
+    check_rmse_outside = _rms(np.asarray(outside_rows)) if outside_rows else math.nan
+    corr, report, account = control.corrections, control.report, georef.to_dict()
+    return ReconstructionSummary({
+        "registered": len(registered),
+        "total": len(kfs.names),
+        "registered_fraction": round(len(registered) / len(kfs.names), 4),
+        "models": [r.num_reg_images() for r in models],
+        "points": int(sum(r.num_points3D() for r in models)),
+        "reprojection_px": _num(reprojection_px),
+        "gcp_rmse_m": _num(control.gcp_rmse),
+        "gcps_used": len(report["residuals"]),
+        "checkpoint_rmse_m": _num(check_rmse),
+        "checkpoints": len(inside_rows),
+        "checkpoint_rmse_beyond_track_m": _num(check_rmse_outside),
+        "checkpoints_beyond_track": len(outside_rows),
+        # Against the GNSS positions as corrected (clock, lever arm) when they were fitted to the GCPs.
+        "gnss_rmse_m": _num(corr.rms_m if corr is not None else _rms(gnss_res)),
+        "gnss_rmse_uncorrected_m": _num(_rms(gnss_res)),
+        "georeferenced_by": georef.georeferenced_by,
+        **{k: account[k] for k in _CLOCK_KEYS if k in account},
+        "gcps_rejected": report["rejected"],
+        "seconds": round(seconds, 3),
+        "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
+        "initial_pair": mapped.init[2] if mapped.init else None,
+        "timings": {"features_matching_s": round(mapped.matching_s, 3), "mapping_s": round(mapped.mapping_s, 3), **control.timings},
+    })
+
+
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Reconstruct and georeference the key frames; see the module docstring.
 
@@ -937,15 +1245,13 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         return merge_chunk_reconstructions(project, settings)
     started = time.time()
     cfg = settings.reconstruct
+    params = _core_params(cfg)
     kf_dir = project.stage_dir("keyframes")
     checked = read_inputs(project, settings)
-    kfs, ctl, odm = checked.keyframes, checked.control, checked.gcp_list
+    kfs = checked.keyframes
     warnings = list(checked.warnings)
     timing = _read_timing(project, kfs)
-    if timing is not None and timing.estimate_lever and ctl is None and not odm:
-        raise _lever_unknown("the project has no GCPs (inputs.gcps)")  # before minutes of mapping
-    if timing is not None and timing.clock_pending and ctl is None and not odm:
-        raise _clock_unknown("the project has no GCPs (inputs.gcps)")
+    _require_control_for_unknowns(timing, checked)
     if cfg.seed >= 0:
         pycolmap.set_random_seed(cfg.seed)
     # COLMAP logs every image and pair through glog (thousands of lines on stderr):
@@ -955,243 +1261,20 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     with atomic_dir(out_dir) as tmp:
         work = tmp / "work"
         work.mkdir()
-        db_path = work / "database.db"
-        progress.start(None, "features and matching")
-        t0 = time.time()
-        _features_and_matches(db_path, kf_dir, kfs, cfg, work)
-        t_match = time.time() - t0
-        progress.start(None, "incremental mapping")
-        t0 = time.time()
-        init = _initial_pair(db_path, kfs, cfg)
-        models = _map(db_path, kf_dir, work / "mapper", cfg, init[:2] if init else None)
-        t_map = time.time() - t0
-        if not models:
-            raise ProcessingError(
-                f"no model could be built from the {len(kfs.names)} key frames (too few matches between them)",
-                hint="check the key-frame overlap (keyframes.overlap) and the masks",
-            )
-        gnss_fits = []
-        for rec in models:
-            t, rms = _align_to_gnss(rec, kfs, cfg)
-            gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": _num(rms), "registered": rec.num_reg_images()})
-            if not (rms <= max(10 * cfg.prior_sigma_m, 0.5)):
-                warnings.append(
-                    f"a model of {rec.num_reg_images()} key frames departs from its GNSS positions by {rms:.2f} m RMS: "
-                    "its geometry is probably wrong (check the key-frame overlap and reconstruct.init_* settings)"
-                )
-        registered = sorted({img.name for rec in models for img in rec.images.values() if img.has_pose})
-        unregistered = [n for n in kfs.names if n not in set(registered)]
-        if len(models) > 1:
-            warnings.append(
-                f"{len(models)} partial models (sizes {', '.join(str(r.num_reg_images()) for r in models)}); "
-                "each is tied to the GNSS track in the same local frame and written as sparse/<i>"
-            )
-        if unregistered:
-            warnings.append(f"{len(unregistered)} of {len(kfs.names)} key frames not registered: " + ", ".join(unregistered[:10]))
-
-        # Ground control.
-        gcp_report: dict[str, Any] = {"detected": {}, "similarity": None, "residuals": {}, "bundle_adjustment": None, "rejected": []}
-        corr: _Corrections | None = None
-        check_rows: list[tuple[str, float, float, float]] = []
-        timings_extra: dict[str, float] = {}
-        gcp_rmse = math.nan
-        control_local: dict[str, NDArray[np.float64]] = {}
-        kind: dict[str, str] = {}
-        obs: dict[str, list[_Obs]] = {}
-        if ctl is not None:
-            control_local.update(ctl.local)
-            kind.update(ctl.kind)
-        if ctl is not None or odm:
-            t0 = time.time()
-            name_to_obs = {img.name: (m, img.image_id) for m, rec in enumerate(models) for img in rec.images.values() if img.has_pose}
-            for gid, o in _detect_targets(kf_dir, models, settings, progress):
-                if gid in control_local:
-                    obs.setdefault(gid, []).append(o)
-            for gid, image, uv, local in odm:
-                if image not in name_to_obs:
-                    continue
-                control_local.setdefault(gid, local)
-                kind.setdefault(gid, "gcp")
-                m, iid = name_to_obs[image]
-                obs.setdefault(gid, []).append(_Obs(m, iid, image, uv, "gcp_list"))
-            gcp_report["detected"] = {gid: len(v) for gid, v in sorted(obs.items())}
-            gcp_ids = [g for g in control_local if kind.get(g) == "gcp"]
-            src, dst, used = [], [], []
-            for gid in gcp_ids:
-                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
-                if xyz is not None:
-                    src.append(xyz)
-                    dst.append(control_local[gid])
-                    used.append(gid)
-            inlier_ids: list[str] = list(used)
-            if len(used) >= 3:
-                # GCPs are the survey's truth: they are checked only against each other
-                # (leave-one-out), never rejected as a set for disagreeing with the GNSS.
-                from railsight.core.georef import reject_gcp_outliers, umeyama
-
-                s_arr, d_arr = np.asarray(src), np.asarray(dst)
-                loo = reject_gcp_outliers(s_arr, d_arr, factor=cfg.gcp_outlier_factor, min_m=cfg.gcp_ransac_m)
-                outliers = [used[i] for i, _ in loo.rejected]
-                for i, r_m in loo.rejected:
-                    warnings.append(
-                        f"GCP {used[i]} disagrees with the other GCPs by {r_m:.3f} m (leave-one-out; they agree to {loo.scale:.3f} m) "
-                        "and was left out: check its survey coordinates and its target id"
-                    )
-                try:
-                    transform = umeyama(s_arr[loo.inliers], d_arr[loo.inliers])
-                except ValueError:
-                    transform = None
-                    warnings.append("the triangulated GCPs are collinear; the model keeps its GNSS georeferencing")
-                if transform is not None:
-                    sim = _to_sim3d(transform)
-                    for rec in models:
-                        rec.transform(sim)
-                    kfs.tied = _tied_track(models, kfs)
-                    inlier_ids = [g for g, ok in zip(used, loo.inliers) if ok]
-                    gcp_report["similarity"] = {
-                        **transform.to_dict(), "inliers": inlier_ids, "outliers": outliers,
-                        "leave_one_out_m": {g: _num(r) for g, r in zip(used, loo.loo_residuals)},
-                    }
-                gcp_report["rejected"] = [{"id": used[i], "leave_one_out_m": round(r_m, 4), "others_agree_m": _num(loo.scale)} for i, r_m in loo.rejected]
-            elif ctl is not None:
-                warnings.append(f"only {len(used)} GCP(s) seen in two or more registered key frames: no GCP similarity, the GNSS georeferencing stays")
-            inside_gcps = sum(kfs.drove_past(control_local[g]) for g in inlier_ids)
-            # The clock, the lever arm and the GNSS weight are fitted to the GCPs when the GCPs
-            # define the datum where the train drove (on the demo, 2 such GCPs and one far
-            # ahead gave a 7 cm wrong shift).
-            fit_ok = (
-                timing is not None and cfg.gnss_shift_min_gcps > 0 and gcp_report["similarity"] is not None
-                and inside_gcps >= cfg.gnss_shift_min_gcps
-            )
-            if timing is not None and timing.estimate_lever and not (fit_ok and inside_gcps >= 3):
-                raise _lever_unknown(f"only {inside_gcps} GCP(s) along the driven track tie the model")
-            if timing is not None and timing.clock_pending and not fit_ok:
-                raise _clock_unknown(f"only {inside_gcps} GCP(s) along the driven track tie the model")
-            if fit_ok:
-                corr = _fit_corrections(models, kfs, timing, cfg)
-                gcp_report["gnss_prefit"] = corr.to_dict(timing)
-                _check_agreement(corr, timing, cfg)  # no adjustment mends metres
-            # One GCP already helps: the GNSS priors in the adjustment fix the datum, the GCPs correct it locally.
-            # Check points never enter: inlier_ids holds only kind "gcp".
-            if cfg.gcp_bundle_adjustment and inlier_ids:
-                progress.start(None, "bundle adjustment with GCPs")
-                t_ba = time.time()
-                shift_ok = cfg.gnss_shift_min_gcps > 0 and gcp_report["similarity"] is not None and inside_gcps >= cfg.gnss_shift_min_gcps
-                gcp_report["gnss_shift_estimated"] = shift_ok
-                gcp_report["bundle_adjustment"] = _gcp_bundle_adjustment(
-                    models, {g: control_local[g] for g in inlier_ids}, obs, kfs, cfg, estimate_shift=shift_ok,
-                    timing=timing, corr=corr,
-                )
-                if corr is not None:
-                    # The adjustment refined the corrections (of the largest model, which is listed first).
-                    delta = next((r.get("corrections_delta") for r in gcp_report["bundle_adjustment"].values() if "corrections_delta" in r), None)
-                    if delta is not None:
-                        adjusted = corr.params + np.asarray(delta)
-                        # The sigmas: the same fit on the adjusted cameras (which the priors pulled
-                        # towards the GNSS, so its GNSS sigma would read low: the fitted one stays).
-                        final = _fit_corrections(models, kfs, timing, cfg)
-                        gcp_report["corrections_refit"] = [round(float(v), 5) for v in final.params]
-                        corr = _Corrections(adjusted, final.sigma, corr.prior_sigma, corr.gnss_sigma_m, final.rms_m, corr.prior_rms_m, corr.n_videos)
-                timings_extra["gcp_adjustment_s"] = round(time.time() - t_ba, 3)
-                for m, rep in gcp_report["bundle_adjustment"].items():
-                    if "skipped" in rep:
-                        warnings.append(f"GCP bundle adjustment of model {m} skipped: {rep['skipped']}")
-            # GCP residuals after everything: re-triangulate in the final model.  As for
-            # check points, the RMSE is over those the train drove past: one ahead of the
-            # last key frame is triangulated from a few distant, nearly collinear views.
-            res = []
-            for gid in inlier_ids:
-                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
-                if xyz is not None:
-                    d = xyz - control_local[gid]
-                    inside = kfs.drove_past(control_local[gid])
-                    if inside:
-                        res.append(d)
-                    gcp_report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px), "inside": inside}
-            gcp_rmse = _rms(np.asarray(res)) if res else math.nan
-            for gid in sorted(g for g in control_local if kind.get(g) == "check"):
-                xyz, rms_px, n = _triangulate(models, obs.get(gid, []), cfg.gcp_max_reproj_px)
-                if xyz is not None:
-                    d = xyz - control_local[gid]
-                    inside = kfs.drove_past(control_local[gid])
-                    check_rows.append((gid, float(d[0]), float(d[1]), float(d[2]), inside))
-            gcp_report["seconds"] = round(time.time() - t0, 3)
-            if corr is not None and timing is not None:
-                _check_agreement(corr, timing, cfg)
-        # The accuracy of the mapped corridor: check points the train drove past.
-        # Those ahead of the last key frame (seen only from afar) are listed apart.
-        inside_rows = [r[1:4] for r in check_rows if r[4]]
-        outside_rows = [r[1:4] for r in check_rows if not r[4]]
-        check_rmse = _rms(np.asarray(inside_rows)) if inside_rows else math.nan
-        check_rmse_outside = _rms(np.asarray(outside_rows)) if outside_rows else math.nan
-
-        # Outputs.
-        sparse = tmp / "sparse"
-        for m, rec in enumerate(models):
-            d = sparse / str(m)
-            d.mkdir(parents=True)
-            rec.write_binary(str(d))
-        xyz_all, rgb_all = [], []
-        for rec in models:
-            for p in rec.points3D.values():
-                xyz_all.append(p.xyz)
-                rgb_all.append(p.color)
-        xyz_abs = (np.asarray(xyz_all, dtype=np.float64).reshape(-1, 3) + kfs.origin) if xyz_all else np.zeros((0, 3))
-        write_ply(tmp / "sparse.ply", xyz_abs, np.asarray(rgb_all, dtype=np.uint8).reshape(-1, 3),
-                  comments=[f"crs {settings.project.crs}", "coordinates absolute (origin already added)"])
-        reproj = [rec.compute_mean_reprojection_error() for rec in models]
-        weights = [rec.compute_num_observations() for rec in models]
-        reprojection_px = float(np.average(reproj, weights=weights)) if sum(weights) else math.nan
-        gnss_res = []
-        index = {n: i for i, n in enumerate(kfs.names)}
-        for rec in models:
-            for name, c in _centres(rec).items():
-                p = kfs.local[index[name]]
-                if np.all(np.isfinite(p)):
-                    gnss_res.append(c - p)
-        georef = {
-            "crs": settings.project.crs,
-            "origin": kfs.origin.tolist(),
-            "model_coordinates": "local: project CRS minus origin (metres)",
-            "gnss_alignment": gnss_fits,
-            "gcp": gcp_report,
-            "transform": gcp_report["similarity"] or (gnss_fits[0]["transform"] if gnss_fits else None),
-            "residuals": gcp_report["residuals"],
-            "georeferenced_by": _georeferenced_by(gcp_report),
-            **_clock_account(timing, corr),
-        }
-        (tmp / "georef.json").write_text(json.dumps(georef, indent=2, default=float) + "\n", encoding="utf-8")
-        rows = ([gid, f"{de:.4f}", f"{dn:.4f}", f"{dh:.4f}", "yes" if inside else "no"] for gid, de, dn, dh, inside in check_rows)
-        (tmp / "checkpoints.csv").write_text(csv_text(CHECKPOINT_COLUMNS, rows), encoding="utf-8")
+        mapped = _features_matches_and_map(work, kf_dir, kfs, cfg, progress)
+        models = mapped.models
+        gnss_fits = _align_models_to_gnss(models, kfs, cfg, warnings)
+        registered, unregistered = _registration(models, kfs, warnings)
+        control = _ground_control(models, kfs, kf_dir, checked, timing, settings, params, progress, warnings)
+        _write_models(tmp, models, kfs, settings.project.crs)
+        georef = _georef(settings, kfs, gnss_fits, control, timing)
+        write_georef(tmp, georef)
+        write_checkpoints(tmp, control.check_rows)
         (tmp / "unregistered.txt").write_text("".join(f"{n}\n" for n in unregistered), encoding="utf-8")
-        seconds = time.time() - started
-        summary = {
-            "registered": len(registered),
-            "total": len(kfs.names),
-            "registered_fraction": round(len(registered) / len(kfs.names), 4),
-            "models": [r.num_reg_images() for r in models],
-            "points": int(sum(r.num_points3D() for r in models)),
-            "reprojection_px": _num(reprojection_px),
-            "gcp_rmse_m": _num(gcp_rmse),
-            "gcps_used": len(gcp_report["residuals"]),
-            "checkpoint_rmse_m": _num(check_rmse),
-            "checkpoints": len(inside_rows),
-            "checkpoint_rmse_beyond_track_m": _num(check_rmse_outside),
-            "checkpoints_beyond_track": len(outside_rows),
-            # Against the GNSS positions as corrected (clock, lever arm) when they were fitted to the GCPs.
-            "gnss_rmse_m": _num(corr.rms_m if corr is not None else _rms(np.asarray(gnss_res))),
-            "gnss_rmse_uncorrected_m": _num(_rms(np.asarray(gnss_res))),
-            "georeferenced_by": georef["georeferenced_by"],
-            **{k: georef[k] for k in _CLOCK_KEYS if k in georef},
-            "gcps_rejected": gcp_report["rejected"],
-            "seconds": round(seconds, 3),
-            "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
-            "initial_pair": init[2] if init else None,
-            "timings": {"features_matching_s": round(t_match, 3), "mapping_s": round(t_map, 3), **timings_extra},
-        }
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        summary = _summary(models, kfs, registered, georef, control, mapped, time.time() - started)
+        write_summary(tmp, summary)
         shutil.rmtree(work, ignore_errors=True)
-    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary.figures)
 
 
 def _read_checkpoint_rows(path: Path) -> list[list[str]]:

@@ -324,3 +324,46 @@ def test_adjustment_fits_a_clock_error_along_the_trajectory() -> None:
     assert err < 0.02, err
     assert res.gnss_rms_m < 0.03
     del vel
+
+
+def test_level_about_track_turns_a_rolled_rig_upright() -> None:
+    from railsight.core.georef import level_about_track
+
+    # Cameras along x whose image-down axis is rolled 20 deg about the track: the rotation undoes it.
+    centres = np.column_stack([np.linspace(0, 30, 11), np.zeros(11), np.zeros(11)])
+    roll = Rotation.from_rotvec([np.radians(20.0), 0, 0]).as_matrix()
+    downs = np.tile(roll @ np.array([0.0, 0.0, -1.0]), (11, 1))
+    level = level_about_track(centres, downs)
+    np.testing.assert_allclose(level.rotation @ downs[0], [0.0, 0.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(level.apply(centres), centres, atol=1e-9)  # about the track axis: the centres stay
+
+
+def test_tie_to_gcps_leaves_out_the_gcp_that_disagrees() -> None:
+    from railsight.core.georef import GcpTieParams, tie_to_gcps
+
+    rng = np.random.default_rng(5)
+    t = _random_similarity(rng)
+    model = rng.normal(0, 10, (6, 3))
+    survey = t.apply(model)
+    survey[2] += [0.0, 0.0, 1.0]
+    tie = tie_to_gcps(model, survey, GcpTieParams(outlier_factor=4.0, outlier_min_m=0.25))
+    assert [i for i, _ in tie.outliers.rejected] == [2]
+    assert tie.transform is not None
+    np.testing.assert_allclose(tie.transform.apply(model[[0, 1, 3, 4, 5]]), survey[[0, 1, 3, 4, 5]], atol=1e-8)
+
+
+def test_fit_corrections_recovers_a_clock_error_and_corrected_positions_apply_it() -> None:
+    from railsight.core.georef import ClockModel, CorrectionParams, Trajectory, corrected_positions, fit_corrections
+
+    t = np.linspace(0.0, 20.0, 201)
+    traj = Trajectory(t, np.column_stack([3.0 * t, 0.02 * t**2, np.zeros_like(t)]))
+    kf_t = np.linspace(2.0, 18.0, 17)
+    n = len(kf_t)
+    clock = ClockModel(np.zeros(n, dtype=np.int64), kf_t, [traj], np.tile([0.0, -1.0, 0.0], (n, 1)), np.tile([1.0, 0.0, 0.0], (n, 1)), False)
+    centres, _ = traj.at(kf_t + 0.05)  # the cameras were where the GNSS is 50 ms later
+    corr = fit_corrections(centres, np.arange(n), clock, [0.1], CorrectionParams(lever_arm_sigma_m=5.0, gnss_sigma_min_m=0.005))
+    assert corr.n_videos == 1 and corr.params[0] == pytest.approx(0.05, abs=1e-3)
+    assert corr.rms_m < 0.01 < corr.prior_rms_m
+    pos, design = corrected_positions(clock, np.arange(n, dtype=np.int64), corr.params)
+    np.testing.assert_allclose(pos, centres, atol=0.01)
+    assert design.shape == (n, 3, 1)

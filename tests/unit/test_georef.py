@@ -353,7 +353,13 @@ def test_tie_to_gcps_leaves_out_the_gcp_that_disagrees() -> None:
 
 
 def test_fit_corrections_recovers_a_clock_error_and_corrected_positions_apply_it() -> None:
-    from railsight.core.georef import ClockModel, CorrectionParams, Trajectory, corrected_positions, fit_corrections
+    from railsight.core.georef import (
+        ClockModel,
+        CorrectionParams,
+        Trajectory,
+        corrected_positions,
+        fit_corrections,
+    )
 
     t = np.linspace(0.0, 20.0, 201)
     traj = Trajectory(t, np.column_stack([3.0 * t, 0.02 * t**2, np.zeros_like(t)]))

@@ -28,6 +28,7 @@ points must never be passed in: they measure the result.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,6 +39,7 @@ from scipy.spatial.transform import Rotation
 __all__ = ["AdjustmentResult", "adjust_bundle", "poses_from_cam_from_world", "cam_from_world_from_poses"]
 
 Array = NDArray[np.float64]
+Index = NDArray[np.integer[Any]]  # camera, point and row indices
 
 
 @dataclass
@@ -248,7 +250,7 @@ def adjust_bundle(
         # GNSS priors moved by the global corrections (clock, lever arm).
         return g + dmat @ x[n_x:] if npar else g
 
-    def reproj(rmat: Array, cen: Array, cam: Array, xyz: Array, uv: Array, sigma: float) -> tuple[Array, Array, Array, Array]:
+    def reproj(rmat: Array, cen: Array, cam: Index, xyz: Array, uv: Array, sigma: float) -> tuple[Array, Array, Array, Array]:
         # x_cam = R (X - C); pixel = K x_cam / z.  Returns residuals and their
         # derivatives w.r.t. the rotation-vector perturbation, C and X.
         d = xyz - cen[cam]
@@ -305,10 +307,12 @@ def adjust_bundle(
         rmat = rotations_of(rv)
         # d(residual)/d(rotvec) = d/dw · dw/drv with dw/drv = J_l(r) = inverse of the map above.
         jl = np.linalg.inv(rotvec_left_jacobian_inv(rv))
-        rows, cols, vals = [], [], []
+        rows: list[Index] = []
+        cols: list[Index] = []
+        vals: list[Array] = []
         row0 = 0
 
-        def add_reproj(cam: Array, pidx: Array | None, xyz_obs: Array, uv: Array, sigma: float) -> None:
+        def add_reproj(cam: Index, pidx: Index | None, xyz_obs: Array, uv: Array, sigma: float) -> None:
             nonlocal row0
             _, j_w, j_c, j_x = reproj(rmat, cen, cam, xyz_obs, uv, sigma)
             j_r = np.einsum("lij,ljk->lik", j_w, jl[cam])

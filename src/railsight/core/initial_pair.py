@@ -15,6 +15,7 @@ parallax, and a relative translation that points along the optical axis.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -129,8 +130,8 @@ def choose_initial_pair(
 
 
 def inlier_pixels(
-    keypoints1: NDArray[np.float64], keypoints2: NDArray[np.float64], matches: NDArray[np.int64], pixel_offset: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    keypoints1: NDArray[np.floating[Any]], keypoints2: NDArray[np.floating[Any]], matches: NDArray[np.int64], pixel_offset: float
+) -> tuple[NDArray[np.floating[Any]], NDArray[np.floating[Any]]]:
     """The matched keypoint positions of a pair, shifted by ``-pixel_offset`` (COLMAP → OpenCV: 0.5)."""
     m = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
     return keypoints1[m[:, 0], :2] - pixel_offset, keypoints2[m[:, 1], :2] - pixel_offset

@@ -99,7 +99,7 @@ def _detect_refined(gray: NDArray[np.uint8], dictionary: Any, params: Any) -> tu
             if ci is not None:
                 hit = [q for q, i in zip(cc, ci.reshape(-1)) if int(i) == int(mid)]
                 if len(hit) == 1:
-                    best = np.asarray(hit[0], dtype=np.float32).reshape(4, 2) + np.float32([x0, y0])
+                    best = np.asarray(hit[0], dtype=np.float32).reshape(4, 2) + np.asarray([x0, y0], dtype=np.float32)
         except cv2.error:
             pass
         refined_all.append(best.reshape(1, 4, 2))
@@ -132,7 +132,7 @@ def detect_aruco(
         (ambiguous).
     """
     if gray.ndim != 2:
-        gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
     params = cv2.aruco.DetectorParameters()
     # Corners from lines fitted to the marker's outer contour.  cornerSubPix with a
     # window of side/8 (of the mean side) crossed the black border of a ground target

@@ -72,7 +72,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -561,7 +561,8 @@ def _detect_targets(kf_dir: Path, models: list[Any], settings: Settings, progres
         mask_img = cv2.imread(str(kf_dir / "masks" / (Path(img.name).name + ".png")), cv2.IMREAD_GRAYSCALE)
         mask = mask_img > 127 if mask_img is not None and gray is not None and mask_img.shape == gray.shape else None
         if gray is not None:
-            for det in detect_aruco(gray, spec.dictionary, mask=mask):
+            # IMREAD_GRAYSCALE gives uint8, which OpenCV's stubs do not say.
+            for det in detect_aruco(cast("NDArray[np.uint8]", gray), spec.dictionary, mask=mask):
                 # OpenCV puts pixel centres at integers, COLMAP (whose model and
                 # keypoints these detections meet) at +0.5: shift into COLMAP's convention.
                 found.append((str(det.id), _Obs(m, img.image_id, img.name, det.center + COLMAP_PIXEL_OFFSET, "aruco")))
@@ -601,107 +602,137 @@ def _gcp_bundle_adjustment(
     points2D, so the adjustment runs in :func:`railsight.core.gcp_adjust.adjust_bundle`
     on arrays read from the model.  Only ``gcp`` points may be in ``control``.
     """
+    return {str(m): _adjust_model(m, rec, control, obs, kfs, cfg, estimate_shift, timing, corr) for m, rec in enumerate(models)}
+
+
+@dataclass
+class _GnssPriors:
+    """The GNSS camera-centre priors of one model's adjustment, and the corrections as its unknowns (None: none)."""
+
+    centres: NDArray[np.float64]
+    shift: NDArray[np.float64]
+    sigma_m: float
+    design: NDArray[np.float64] | None = None
+    param_prior: NDArray[np.float64] | None = None
+    param_sigma: NDArray[np.float64] | None = None
+    param_start: NDArray[np.float64] | None = None
+
+
+def _gnss_priors(
+    rec: Any, image_ids: list[int], kfs: _KeyFrames, cfg: ReconstructSettings, estimate_shift: bool, timing: _Timing | None,
+    corr: GnssCorrections | None,
+) -> _GnssPriors:
+    index = {n: i for i, n in enumerate(kfs.names)}
+    gnss = np.asarray([kfs.local[index[rec.images[i].name]] for i in image_ids], dtype=np.float64)
+    # GNSS shift parameter, as in a combined GNSS/GCP block adjustment: the camera
+    # positions may share an offset (mostly along the track: 8 m/s x 12 ms of clock
+    # sync is 10 cm at 30 km/h) that the GCPs, now defining the datum, reveal.  The
+    # priors then hold the shape of the path, not its offset.
+    centres = np.asarray([rec.images[i].projection_center() for i in image_ids], dtype=np.float64)
+    design, p_prior, p_sigma, p_start, sigma_m = None, None, None, None, cfg.prior_sigma_m
+    if timing is not None and corr is not None:
+        # The clock (and an unknown lever arm) are unknowns of the adjustment: every GNSS
+        # prior moves along the trajectory by velocity x dt.  They start from the fit to
+        # the GCP-tied cameras; their priors stay ingest's (a correction of 0 +- sigma).
+        kf = np.asarray([index[rec.images[i].name] for i in image_ids], dtype=np.int64)
+        gnss, design = corrected_positions(timing.clock, kf, corr.params)
+        p_prior, p_sigma = -corr.params, corr.prior_sigma
+        p_start = np.zeros_like(corr.params)  # from the fit, not from ingest's (possibly seconds off) clock
+        sigma_m = corr.gnss_sigma_m  # fitted to the GCPs, not assumed
+    known = np.all(np.isfinite(gnss), axis=1)
+    # What the clock and lever arm leave of a common offset (a GNSS datum or antenna
+    # phase-centre offset against the survey: seen 4 cm in height) goes as a shift.
+    shift = np.median(centres[known] - gnss[known], axis=0) if estimate_shift and known.sum() >= 3 else np.zeros(3)
+    return _GnssPriors(gnss + shift, shift, sigma_m, design, p_prior, p_sigma, p_start)
+
+
+def _tie_observations(
+    rec: Any, cam_of: dict[int, int], max_points: int
+) -> tuple[list[int], NDArray[np.float64], list[int], list[int], list[Any]]:
+    """The tie points of the adjustment (the longest tracks when capped) and their observations: camera, point, pixel."""
+    pids = sorted(rec.point3D_ids())
+    if max_points and len(pids) > max_points:
+        # Longest tracks tie the most cameras together per unknown.
+        lengths = np.asarray([rec.points3D[p].track.length() for p in pids])
+        keep = np.sort(np.argsort(-lengths, kind="stable")[:max_points])
+        pids = [pids[i] for i in keep]
+    xyz = np.asarray([rec.points3D[p].xyz for p in pids], dtype=np.float64).reshape(-1, 3)
+    oc, op, ouv = [], [], []
+    for j, pid in enumerate(pids):
+        for el in rec.points3D[pid].track.elements:
+            oc.append(cam_of[el.image_id])
+            op.append(j)
+            ouv.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+    return pids, xyz, oc, op, ouv
+
+
+def _adjust_model(
+    m: int, rec: Any, control: dict[str, NDArray[np.float64]], obs: dict[str, list[_Obs]], kfs: _KeyFrames, cfg: ReconstructSettings,
+    estimate_shift: bool, timing: _Timing | None, corr: GnssCorrections | None,
+) -> dict[str, Any]:
+    """Adjust model ``m`` (see :func:`_gcp_bundle_adjustment`); its report, with ``skipped`` when it was not adjusted."""
     import pycolmap
 
     from railsight.core.gcp_adjust import adjust_bundle
 
-    index = {n: i for i, n in enumerate(kfs.names)}
-    report: dict[str, Any] = {}
-    for m, rec in enumerate(models):
-        t0 = time.time()
-        image_ids = sorted(i for i in rec.reg_image_ids())
-        cams = [rec.cameras[rec.images[i].camera_id] for i in image_ids]
-        if any(c.model_name not in ("PINHOLE", "SIMPLE_PINHOLE") for c in cams):
-            # The adjustment models no lens distortion: raw (distorted) frames are not adjusted.
-            report[str(m)] = {"skipped": "the camera model has distortion parameters; only undistorted key frames are adjusted"}
-            continue
-        cam_of = {iid: j for j, iid in enumerate(image_ids)}
-        ks = np.asarray([c.calibration_matrix() for c in cams], dtype=np.float64)
-        rots, trans = [], []
-        for iid in image_ids:
-            mat = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
-            rots.append(mat[:, :3])
-            trans.append(mat[:, 3])
-        gnss = np.asarray([kfs.local[index[rec.images[i].name]] for i in image_ids], dtype=np.float64)
-        # GNSS shift parameter, as in a combined GNSS/GCP block adjustment: the camera
-        # positions may share an offset (mostly along the track: 8 m/s x 12 ms of clock
-        # sync is 10 cm at 30 km/h) that the GCPs, now defining the datum, reveal.  The
-        # priors then hold the shape of the path, not its offset.
-        centres = np.asarray([rec.images[i].projection_center() for i in image_ids], dtype=np.float64)
-        design, p_prior, p_sigma, p_start, sigma_m = None, None, None, None, cfg.prior_sigma_m
-        if timing is not None and corr is not None:
-            # The clock (and an unknown lever arm) are unknowns of the adjustment: every GNSS
-            # prior moves along the trajectory by velocity x dt.  They start from the fit to
-            # the GCP-tied cameras; their priors stay ingest's (a correction of 0 +- sigma).
-            kf = np.asarray([index[rec.images[i].name] for i in image_ids], dtype=np.int64)
-            gnss, design = corrected_positions(timing.clock, kf, corr.params)
-            p_prior, p_sigma = -corr.params, corr.prior_sigma
-            p_start = np.zeros_like(corr.params)  # from the fit, not from ingest's (possibly seconds off) clock
-            sigma_m = corr.gnss_sigma_m  # fitted to the GCPs, not assumed
-        known = np.all(np.isfinite(gnss), axis=1)
-        # What the clock and lever arm leave of a common offset (a GNSS datum or antenna
-        # phase-centre offset against the survey: seen 4 cm in height) goes as a shift.
-        shift = np.median(centres[known] - gnss[known], axis=0) if estimate_shift and known.sum() >= 3 else np.zeros(3)
-        gnss = gnss + shift
-        # Tie points with their observations (track length >= 2 by construction of the model).
-        pids = sorted(rec.point3D_ids())
-        if cfg.adjust_max_points and len(pids) > cfg.adjust_max_points:
-            # Longest tracks tie the most cameras together per unknown.
-            lengths = np.asarray([rec.points3D[p].track.length() for p in pids])
-            keep = np.sort(np.argsort(-lengths, kind="stable")[: cfg.adjust_max_points])
-            pids = [pids[i] for i in keep]
-        xyz = np.asarray([rec.points3D[p].xyz for p in pids], dtype=np.float64).reshape(-1, 3)
-        oc, op, ouv = [], [], []
-        for j, pid in enumerate(pids):
-            for el in rec.points3D[pid].track.elements:
-                oc.append(cam_of[el.image_id])
-                op.append(j)
-                ouv.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
-        gids = sorted(control)
-        gc, gp, guv = [], [], []
-        for g_index, gid in enumerate(gids):
-            for o in obs.get(gid, []):
-                if o.model == m and o.image_id in cam_of:
-                    gc.append(cam_of[o.image_id])
-                    gp.append(g_index)
-                    guv.append(o.uv)
-        if not gc:
-            report[str(m)] = {"skipped": "no GCP observation in this model"}
-            continue
-        try:
-            res = adjust_bundle(
-                ks, np.asarray(rots), np.asarray(trans), xyz, oc, op, np.asarray(ouv).reshape(-1, 2),
-                gnss_centres=gnss, gcp_xyz=np.asarray([control[g] for g in gids]).reshape(-1, 3),
-                gcp_obs_camera=gc, gcp_obs_point=gp, gcp_obs_uv=np.asarray(guv).reshape(-1, 2),
-                gnss_design=design, param_prior=p_prior, param_sigma=p_sigma, param_start=p_start,
-                tie_sigma_px=cfg.tie_sigma_px, prior_sigma_m=sigma_m, gcp_sigma_px=cfg.gcp_sigma_px,
-                loss_scale=cfg.adjust_loss_scale, max_nfev=cfg.adjust_max_iterations,
-            )
-        except ValueError as exc:
-            report[str(m)] = {"skipped": str(exc)}
-            continue
-        if not (np.isfinite(res.tie_rms_px) and res.tie_rms_px <= max(3.0 * res.tie_rms_px_before, 2.0)):
-            # A diverged solve (bad start, e.g. a wrong GCP similarity) must not replace the model.
-            report[str(m)] = {**res.to_dict(), "skipped": f"rejected: tie reprojection {res.tie_rms_px:.3g} px after vs {res.tie_rms_px_before:.3g} px before"}
-            continue
-        for j, iid in enumerate(image_ids):
-            r = res.rotations[j]
-            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ res.centres[j])
-            img = rec.images[iid]
-            img.frame.set_cam_from_world(img.camera_id, pose)
-        for j, pid in enumerate(pids):
-            rec.points3D[pid].xyz = res.points[j]
-        if len(pids) < rec.num_points3D():
-            # The points left out follow the new poses: points-only BA with every pose fixed.
-            _refine_points_only(rec, cfg)
-        rec.update_point_3d_errors()
-        report[str(m)] = {
-            **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
-            "tie_points": len(pids), "cameras": len(image_ids), "gnss_shift_m": [round(float(v), 4) for v in shift],
-            "gnss_sigma_m": _num(sigma_m), "seconds": round(time.time() - t0, 3),
-        }
-        if design is not None:
-            report[str(m)]["corrections_delta"] = [float(v) for v in res.params]
+    t0 = time.time()
+    image_ids = sorted(i for i in rec.reg_image_ids())
+    cams = [rec.cameras[rec.images[i].camera_id] for i in image_ids]
+    if any(c.model_name not in ("PINHOLE", "SIMPLE_PINHOLE") for c in cams):
+        # The adjustment models no lens distortion: raw (distorted) frames are not adjusted.
+        return {"skipped": "the camera model has distortion parameters; only undistorted key frames are adjusted"}
+    cam_of = {iid: j for j, iid in enumerate(image_ids)}
+    ks = np.asarray([c.calibration_matrix() for c in cams], dtype=np.float64)
+    rots, trans = [], []
+    for iid in image_ids:
+        mat = np.asarray(rec.images[iid].cam_from_world().matrix(), dtype=np.float64)
+        rots.append(mat[:, :3])
+        trans.append(mat[:, 3])
+    priors = _gnss_priors(rec, image_ids, kfs, cfg, estimate_shift, timing, corr)
+    # Tie points with their observations (track length >= 2 by construction of the model).
+    pids, xyz, oc, op, ouv = _tie_observations(rec, cam_of, cfg.adjust_max_points)
+    gids = sorted(control)
+    gc, gp, guv = [], [], []
+    for g_index, gid in enumerate(gids):
+        for o in obs.get(gid, []):
+            if o.model == m and o.image_id in cam_of:
+                gc.append(cam_of[o.image_id])
+                gp.append(g_index)
+                guv.append(o.uv)
+    if not gc:
+        return {"skipped": "no GCP observation in this model"}
+    try:
+        res = adjust_bundle(
+            ks, np.asarray(rots), np.asarray(trans), xyz, oc, op, np.asarray(ouv).reshape(-1, 2),
+            gnss_centres=priors.centres, gcp_xyz=np.asarray([control[g] for g in gids]).reshape(-1, 3),
+            gcp_obs_camera=gc, gcp_obs_point=gp, gcp_obs_uv=np.asarray(guv).reshape(-1, 2),
+            gnss_design=priors.design, param_prior=priors.param_prior, param_sigma=priors.param_sigma, param_start=priors.param_start,
+            tie_sigma_px=cfg.tie_sigma_px, prior_sigma_m=priors.sigma_m, gcp_sigma_px=cfg.gcp_sigma_px,
+            loss_scale=cfg.adjust_loss_scale, max_nfev=cfg.adjust_max_iterations,
+        )
+    except ValueError as exc:
+        return {"skipped": str(exc)}
+    if not (np.isfinite(res.tie_rms_px) and res.tie_rms_px <= max(3.0 * res.tie_rms_px_before, 2.0)):
+        # A diverged solve (bad start, e.g. a wrong GCP similarity) must not replace the model.
+        return {**res.to_dict(), "skipped": f"rejected: tie reprojection {res.tie_rms_px:.3g} px after vs {res.tie_rms_px_before:.3g} px before"}
+    for j, iid in enumerate(image_ids):
+        r = res.rotations[j]
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ res.centres[j])
+        img = rec.images[iid]
+        img.frame.set_cam_from_world(img.camera_id, pose)
+    for j, pid in enumerate(pids):
+        rec.points3D[pid].xyz = res.points[j]
+    if len(pids) < rec.num_points3D():
+        # The points left out follow the new poses: points-only BA with every pose fixed.
+        _refine_points_only(rec, cfg)
+    rec.update_point_3d_errors()
+    report: dict[str, Any] = {
+        **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
+        "tie_points": len(pids), "cameras": len(image_ids), "gnss_shift_m": [round(float(v), 4) for v in priors.shift],
+        "gnss_sigma_m": _num(priors.sigma_m), "seconds": round(time.time() - t0, 3),
+    }
+    if priors.design is not None:
+        report["corrections_delta"] = [float(v) for v in res.params]
     return report
 
 

@@ -105,6 +105,7 @@ from railsight.core.surface import TrackSurface
 from railsight.core.true_ortho import View, mask_feather
 from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
+from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET
 from railsight.io.products.keyframes import read_keyframes
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
@@ -115,8 +116,6 @@ __all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "ru
 
 #: Nodata value of dsm.tif.
 DSM_NODATA = -9999.0
-#: COLMAP pixel coordinates = OpenCV pixel coordinates + this (see the reconstruct stage).
-COLMAP_PIXEL_OFFSET = 0.5
 
 
 

@@ -1,4 +1,4 @@
-"""Speed and peak memory of mosaicking chunk orthos (``railsight.stages.ortho.mosaic_chunks``), on two corridor lengths.
+"""Speed and peak memory of mosaicking chunk orthos (``railsight.stages.merge.ortho.mosaic_chunks``), on two corridor lengths.
 
 Usage::
 
@@ -68,7 +68,7 @@ def _prepare(work: Path, length: float, gsd: float, chunk_m: float, overlap_m: f
 
     from railsight.core.chunking import core_polygon
     from railsight.io.cog import CogWriter, RasterSpec
-    from railsight.stages.ortho import DSM_NODATA
+    from railsight.io.rasters import DSM_NODATA
 
     root = work / f"corridor_{length:g}_{gsd:g}_{chunk_m:g}_{overlap_m:g}"
     if (root / "done.json").is_file():
@@ -114,7 +114,7 @@ def _prepare(work: Path, length: float, gsd: float, chunk_m: float, overlap_m: f
 def _child(root: str, length: float, gsd: float, chunk_m: float) -> None:
     from railsight.config import settings_from_mapping
     from railsight.core.chunking import core_polygon
-    from railsight.stages.ortho import mosaic_chunks
+    from railsight.stages.merge.ortho import mosaic_chunks
 
     cuts = _cuts(length, chunk_m)
     path = _path(length)

@@ -5,6 +5,12 @@ whose ``run(project, settings, progress)`` writes the stage's folder and returns
 a :class:`StageResult`.  The pipeline records every run in the manifest and
 skips a stage whose settings, inputs (external files and the outputs of the
 stages before it) and outputs are unchanged since its last successful run.
+
+A project whose corridor needs more than one chunk (:func:`chunk_plan`) is
+mapped chunk by chunk by the ``chunks`` stage (:mod:`railsight.chunked`);
+the stages of :data:`CHUNK_STAGES` then make the project's products from
+the chunks' through their ``merge`` hook, and a stage without one does not
+apply.
 """
 
 from __future__ import annotations
@@ -20,13 +26,22 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from railsight.config import Settings
+from railsight.core.chunking import ChunkPlan, plan_corridor
 from railsight.errors import ParameterError, ProjectError, RailsightError
+from railsight.io.chunk_products import CHUNK_JSON, ChunkedRun, read_chunked_run
+from railsight.io.frame_columns import read_frame_columns
 from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
 
 log = logging.getLogger(__name__)
 
 #: Stage modules in pipeline order; later issues append theirs.
 STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "chunks", "keyframes", "reconstruct", "ortho", "detect", "evaluate", "report")
+#: Stages whose module is not ``railsight.stages.<name>``: the chunked layer runs the others per chunk.
+_MODULE_PATHS = {"chunks": "railsight.chunked"}
+#: The stages run in every chunk of a project mapped in chunks, in order.
+CHUNK_STAGES = ("keyframes", "reconstruct", "ortho", "detect")
+#: Where the chunk plan reads the camera path (project-relative).
+FRAMES = "ingest/frames.csv"
 
 
 class Progress(Protocol):
@@ -85,6 +100,23 @@ class Stage:
     sections
         Further settings sections its results depend on (``chunks`` runs
         the stages after it in every chunk).
+    merge
+        For a stage of :data:`CHUNK_STAGES`: its product made from the
+        chunks' (``merge(project, settings, progress, chunked_run)``), run
+        instead of ``run`` in a project mapped in chunks.  None: the stage
+        does not apply there (``in_chunks`` says why).
+    in_chunks
+        What the chunks do instead of a stage without ``merge``, for its
+        "not applicable" message.
+    needs
+        Stages without which this one does not apply (unless ``present``):
+        when one does not apply, neither does this, for the reason
+        ``needs_reason`` formats (``{reason}``: the other stage's).
+    present
+        Whether the stage's input is already in place (e.g. an orthophoto
+        from an earlier run), which makes ``needs`` moot.
+    needs_reason
+        The message of an unmet ``needs``, with ``{reason}`` in it.
     """
 
     name: str
@@ -96,11 +128,88 @@ class Stage:
     applies: Callable[[Project, Settings], str | None] = lambda project, settings: None
     reads: tuple[str, ...] = ()
     sections: tuple[str, ...] = ()
+    merge: Callable[[Project, Settings, Progress, ChunkedRun], StageResult] | None = None
+    in_chunks: str = "it runs in each chunk (chunks/)"
+    needs: tuple[str, ...] = ()
+    present: Callable[[Project], bool] | None = None
+    needs_reason: str = "{reason}"
+
+
+def merge_hook(module: str) -> Callable[[Project, Settings, Progress, ChunkedRun], StageResult]:
+    """A stage's ``merge`` hook: the function ``merge`` of ``module``, imported when first called.
+
+    A stage names its merge module (``railsight.stages.merge.<name>``)
+    instead of importing it, so that no stage module imports another module
+    of ``railsight.stages`` and a stage loads no merge code unless the
+    project is mapped in chunks.
+    """
+
+    def merge(project: Project, settings: Settings, progress: Progress, run: ChunkedRun) -> StageResult:
+        hook: Callable[[Project, Settings, Progress, ChunkedRun], StageResult] = importlib.import_module(module).merge
+        return hook(project, settings, progress, run)
+
+    merge.__qualname__ = f"merge_hook({module!r})"
+    return merge
+
+
+def stage_module(name: str) -> str:
+    """The module that defines the stage ``name`` (its ``STAGE``)."""
+    return _MODULE_PATHS.get(name, f"railsight.stages.{name}")
 
 
 def registered_stages() -> list[Stage]:
     """Return the stages in pipeline order."""
-    return [importlib.import_module(f"railsight.stages.{name}").STAGE for name in STAGE_MODULES]
+    return [importlib.import_module(stage_module(name)).STAGE for name in STAGE_MODULES]
+
+
+_PLAN_CACHE: dict[tuple[str, int, int, float, float], ChunkPlan | None] = {}
+
+
+def chunk_plan(project: Project, settings: Settings) -> ChunkPlan | None:
+    """The project's chunks, or None when it is mapped whole (or ingest has not run).
+
+    A project is chunked when its camera path needs more than one chunk of
+    ``chunks.length_m`` (:func:`railsight.core.chunking.plan_corridor`).
+    """
+    path = project.root / FRAMES
+    if not path.is_file() or (project.root / CHUNK_JSON).is_file():
+        return None  # no positions yet, or a chunk itself (never cut again)
+    st = path.stat()
+    cfg = settings.chunks
+    key = (str(path), st.st_mtime_ns, st.st_size, cfg.length_m, cfg.overlap_m)
+    if key in _PLAN_CACHE:
+        return _PLAN_CACHE[key]
+    f = read_frame_columns(path)
+    plan = plan_corridor(f.frame, f.video, f.e, f.n, f.gnss_ok, f.video_time_s, cfg.length_m, cfg.overlap_m)
+    _PLAN_CACHE.clear()
+    _PLAN_CACHE[key] = plan
+    return plan
+
+
+def _merges(stage: Stage, project: Project, settings: Settings) -> bool:
+    """Whether ``stage`` is one the chunks run, in a project mapped in chunks."""
+    return stage.name in CHUNK_STAGES and chunk_plan(project, settings) is not None
+
+
+def not_applicable(stage: Stage, project: Project, settings: Settings) -> str | None:
+    """Why ``stage`` does not apply to ``project``, or None when it should run.
+
+    In a project mapped in chunks a stage of :data:`CHUNK_STAGES` applies
+    when it has a ``merge`` hook; otherwise its own ``applies``, then
+    ``present`` and ``needs`` decide.
+    """
+    if _merges(stage, project, settings):
+        return None if stage.merge is not None else f"the corridor is mapped in chunks: {stage.in_chunks}"
+    reason = stage.applies(project, settings)
+    if reason:
+        return reason
+    if stage.present is not None and stage.present(project):
+        return None
+    for name in stage.needs:
+        unmet = not_applicable(stage_by_name(name), project, settings)
+        if unmet:
+            return stage.needs_reason.format(reason=unmet)
+    return None
 
 
 def stage_by_name(name: str) -> Stage:
@@ -190,11 +299,11 @@ def run_stage(
 
 def _run_stage_locked(stage: Stage, project: Project, settings: Settings, progress: Progress, force: bool) -> StageReport:
     manifest = project.manifest()
-    not_applicable = stage.applies(project, settings)
-    if not_applicable:
-        return StageReport(stage.name, "not applicable", reason=not_applicable)
+    why_not = not_applicable(stage, project, settings)
+    if why_not:
+        return StageReport(stage.name, "not applicable", reason=why_not)
     missing = [up for up in stage.after if (r := manifest.get(up)) is None or r.status != "done"]
-    if missing and not all(stage_by_name(m).applies(project, settings) for m in missing):
+    if missing and not all(not_applicable(stage_by_name(m), project, settings) for m in missing):
         raise ProjectError(
             f"stage '{stage.name}' needs the outputs of {', '.join(missing)}",
             hint=f"run 'railsight run {project.root} --until {stage.name}'",
@@ -210,7 +319,10 @@ def _run_stage_locked(stage: Stage, project: Project, settings: Settings, progre
     manifest.set(stage.name, record)
     log.info("stage %s: running (%s)", stage.name, reason)
     try:
-        result = stage.run(project, settings, progress)
+        if stage.merge is not None and _merges(stage, project, settings):
+            result = stage.merge(project, settings, progress, read_chunked_run(project.root, settings.project.crs))
+        else:
+            result = stage.run(project, settings, progress)
     except RailsightError as exc:
         record.status = "failed"
         record.error = str(exc)

@@ -231,6 +231,16 @@ _LOCKS: dict[str, list[int]] = {}
 _LOCKS_GUARD = threading.Lock()
 
 
+def camera_path(project: Project, settings: Settings) -> Path | None:
+    """The lens to undistort with: the calibrate stage's, else ``inputs.camera``, else None."""
+    calibrated = project.stage_dir("calibration") / "camera.json"
+    if calibrated.is_file():
+        return calibrated
+    if settings.inputs.camera:
+        return project.resolve(settings.inputs.camera)
+    return None
+
+
 def sweep_temporaries(folder: Path) -> list[Path]:
     """Remove the temporary files and folders a killed run left in ``folder`` (not below it).
 

@@ -293,7 +293,7 @@ def test_a_chunk_that_fails_for_a_reason_in_its_data_is_an_outcome_not_a_crash(i
     """What a worker returns for a chunk whose data cannot be mapped: the reason, its exit code, nothing raised."""
     from railsight.config import settings_to_yaml
     from railsight.project import open_project
-    from railsight.stages.chunks import ChunkTask, chunk_settings, run_chunk
+    from railsight.chunked import ChunkTask, chunk_settings, run_chunk
 
     project = open_project(_copy(ingested, tmp_path / "p"))
     root = project.root / "chunks" / "c0000"

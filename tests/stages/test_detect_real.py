@@ -144,7 +144,7 @@ def _fake_detection(built: BuiltView, out: Path, *, right_to: float | None = Non
     """A detection folder as detect writes it, drawn from the view's own rails (to test the checker itself)."""
     from railsight.core import seams as sm
     from railsight.io.gpkg import write_gpkg
-    from railsight.stages.detect import _layers
+    from railsight.io.rails_gpkg import rails_layers
 
     rng = np.random.default_rng(0)
     y0, y1 = built.spec.counted_m[0] - 2.0, built.spec.counted_m[1] + 2.0
@@ -172,7 +172,7 @@ def _fake_detection(built: BuiltView, out: Path, *, right_to: float | None = Non
         1435.0 + gauge_off_mm + rng.normal(0, 2.0, n), np.full(n, gauge_off_mm), np.array(["ok"] * n, dtype=object),
     )
     out.mkdir(parents=True)
-    write_gpkg(out / "rails.gpkg", _layers(vec), "EPSG:32636")
+    write_gpkg(out / "rails.gpkg", rails_layers(vec), "EPSG:32636")
     (out / "detect.json").write_text(json.dumps({"tracks": 1, "unpaired_rails": 0, "warnings": [], "details": {}}))
     return out
 

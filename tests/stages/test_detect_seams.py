@@ -28,7 +28,8 @@ from railsight.io.layers import read_layer
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.ortho import OrthoSpec, ortho_truth, score_detection, write_ortho
 from railsight.sim.world import GaugeDefect, World, WorldSpec
-from railsight.stages.detect import detect_file, merge_chunk_detections
+from railsight.stages.detect import detect_file
+from railsight.stages.merge.detect import merge_chunk_detections
 
 CRS = "EPSG:32636"
 S0, S1 = 42.0, 98.0  # the corridor's chainage window (m)

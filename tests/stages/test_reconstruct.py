@@ -23,9 +23,10 @@ import pytest
 from railsight.config import Settings, settings_for_inputs, settings_to_yaml
 from railsight.errors import InputError, ProcessingError
 from railsight.io.campaign import read_campaign
+from railsight.io.checkpoints import CHECKPOINT_COLUMNS
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import Project, create_project, open_project
-from railsight.stages.reconstruct import CHECKPOINT_COLUMNS, read_inputs
+from railsight.stages.reconstruct import read_inputs
 
 # One reconstruction serves every test here: keep them on one xdist worker.
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("reconstruct")]

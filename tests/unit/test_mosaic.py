@@ -27,7 +27,8 @@ from railsight.core.chunking import core_polygon
 from railsight.core.mosaic import align_grids, select_sources
 from railsight.errors import ProcessingError
 from railsight.io.cog import CogWriter, RasterSpec
-from railsight.stages.ortho import DSM_NODATA, mosaic_chunks
+from railsight.io.rasters import DSM_NODATA
+from railsight.stages.merge.ortho import mosaic_chunks
 
 GSD = 0.1
 CUTS = (50.0, 100.0)

@@ -31,7 +31,8 @@ from railsight.errors import ParameterError, ProjectError
 from railsight.io.geotiff import write_geotiff
 from railsight.io.gpkg import point_layer, write_gpkg
 from railsight.io.layers import read_layer
-from railsight.stages.detect import _layers, merge_chunk_detections
+from railsight.io.rails_gpkg import rails_layers
+from railsight.stages.merge.detect import merge_chunk_detections
 
 HALF = (1.435 + 0.072) / 2  # head centre to track centre (m)
 LENGTH = 600.0
@@ -325,7 +326,7 @@ def test_merge_chunk_detections_writes_and_rereads(tmp_path: Path) -> None:
     camp = campaign(0.0)
     gpkgs = []
     for c, vec in enumerate(camp.chunks):
-        gpkgs.append(write_gpkg(tmp_path / f"chunks/c{c:04d}/detect/rails.gpkg", _layers(vec), CRS))
+        gpkgs.append(write_gpkg(tmp_path / f"chunks/c{c:04d}/detect/rails.gpkg", rails_layers(vec), CRS))
     # The merged ortho: a plain grey raster over the corridor, 0.25 m pixels.
     lo = camp.path_xy.min(axis=0) - 20
     hi = camp.path_xy.max(axis=0) + 20
@@ -338,7 +339,7 @@ def test_merge_chunk_detections_writes_and_rereads(tmp_path: Path) -> None:
     assert sorted(p.name for p in result.outputs) == ["detect.json", "quicklook.png", "rails.gpkg"]
     assert all(p.is_file() for p in result.outputs)
     # Exactly the stage's own layers and fields.
-    empty = write_gpkg(tmp_path / "empty.gpkg", _layers(sm.TrackVectors()), CRS)
+    empty = write_gpkg(tmp_path / "empty.gpkg", rails_layers(sm.TrackVectors()), CRS)
     assert _fields(out / "rails.gpkg") == _fields(empty)
     rails = read_layer(out / "rails.gpkg", "rails", CRS)
     pairs = sorted(zip(rails.attributes["track_id"].tolist(), rails.attributes["side"].tolist(), strict=True))
@@ -368,7 +369,7 @@ def js_offsets(js: dict) -> list[float]:
 
 def test_merge_with_an_empty_chunk_and_bad_inputs(tmp_path: Path) -> None:
     camp = campaign(0.0)
-    gpkgs = [write_gpkg(tmp_path / f"c{c}.gpkg", _layers(vec), CRS) for c, vec in enumerate(camp.chunks)]
+    gpkgs = [write_gpkg(tmp_path / f"c{c}.gpkg", rails_layers(vec), CRS) for c, vec in enumerate(camp.chunks)]
     # Chunk 1 found nothing: its file has no rails layer.
     gpkgs[1] = write_gpkg(tmp_path / "nothing.gpkg", [point_layer("other", [0.0], [0.0])], CRS)
     out = tmp_path / "detect"
@@ -395,7 +396,7 @@ def test_merge_with_an_empty_chunk_and_bad_inputs(tmp_path: Path) -> None:
 def test_empty_layers_round_trip(tmp_path: Path) -> None:
     """A chunk whose detect found no track writes empty typed layers; merging such chunks gives empty layers."""
     camp = campaign(0.0)
-    gpkgs = [write_gpkg(tmp_path / f"c{c}.gpkg", _layers(sm.TrackVectors()), CRS) for c in range(3)]
+    gpkgs = [write_gpkg(tmp_path / f"c{c}.gpkg", rails_layers(sm.TrackVectors()), CRS) for c in range(3)]
     res = merge_chunk_detections(gpkgs, camp.cores, camp.path_xy, tmp_path / "detect", CRS, Settings())
     assert res.summary["tracks"] == 0
     assert _fields(tmp_path / "detect/rails.gpkg") == _fields(gpkgs[0])

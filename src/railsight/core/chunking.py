@@ -26,7 +26,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-__all__ = ["CampaignPath", "ChunkSpan", "campaign_path", "core_polygon", "core_polygons", "plan_chunks"]
+__all__ = ["CampaignPath", "ChunkPlan", "ChunkSpan", "campaign_path", "core_polygon", "core_polygons", "plan_chunks", "plan_corridor"]
 
 FloatArray = NDArray[np.float64]
 
@@ -333,3 +333,61 @@ def core_polygons(
         b = ch.cut_after_m if ch.cut_after_m is not None else math.inf
         out.append(core_polygon(path, a, b, half_width_m, extend_m, step_m))
     return out
+
+
+@dataclass(frozen=True)
+class ChunkPlan:
+    """The chunks of a project and the path their chainage runs along."""
+
+    chunks: list[ChunkSpan]
+    path: CampaignPath
+    rows: list[tuple[int, int]]  # per chunk, its first and last row in frames.csv
+    video_time_s: list[tuple[float, float]]
+
+    @property
+    def mapped(self) -> list[ChunkSpan]:
+        """The chunks that have positions (to be mapped)."""
+        return [c for c in self.chunks if c.kind == "track"]
+
+
+def plan_corridor(
+    frame: NDArray[np.int64],
+    video: NDArray[np.int64],
+    e: FloatArray,
+    n: FloatArray,
+    gnss_ok: NDArray[np.bool_],
+    video_time_s: FloatArray,
+    length_m: float,
+    overlap_m: float,
+) -> ChunkPlan | None:
+    """The chunks of a campaign, or None when it is mapped whole.
+
+    A campaign is chunked when its camera path needs more than one chunk
+    with positions of ``length_m`` (overlapping by ``overlap_m``).
+
+    Parameters
+    ----------
+    frame, video, e, n, gnss_ok, video_time_s
+        The columns of ``ingest/frames.csv``, one entry per row: global
+        frame number, video index, position (NaN without one), whether the
+        GNSS fix is usable, time in its video (s).
+    length_m, overlap_m
+        ``chunks.length_m`` and ``chunks.overlap_m``.
+
+    Returns
+    -------
+    ChunkPlan or None
+        None when fewer than two positions make a path, or one chunk holds
+        every positioned frame.
+    """
+    try:
+        cpath, chainage = campaign_path(e, n)
+    except ValueError:
+        return None
+    spans = plan_chunks(frame, video, chainage, gnss_ok, length_m, overlap_m)
+    if sum(c.kind == "track" for c in spans) <= 1:
+        return None
+    row_of = {int(f): i for i, f in enumerate(frame)}
+    rows = [(row_of[c.first_frame], row_of[c.last_frame]) for c in spans]
+    times = [(float(video_time_s[a]), float(video_time_s[b])) for a, b in rows]
+    return ChunkPlan(spans, cpath, rows, times)

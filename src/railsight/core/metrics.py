@@ -43,6 +43,7 @@ __all__ = [
     "order_by_id",
     "point_stats",
     "rms",
+    "rms_3d",
     "truth_gauge_at",
 ]
 
@@ -424,3 +425,9 @@ def truth_gauge_at(points: ArrayLike, left_edge: ArrayLike | LineString, right_e
     """
     p = shapely.points(_xy(points))
     return np.asarray(shapely.distance(_as_line(left_edge), p) + shapely.distance(_as_line(right_edge), p), dtype=np.float64)
+
+
+def rms_3d(residuals: ArrayLike) -> float:
+    """Root mean square length of 3-D residual vectors (``(n, 3)``), NaN when there are none."""
+    v = np.asarray(residuals, dtype=np.float64).reshape(-1, 3)
+    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan

@@ -21,7 +21,10 @@ from numpy.typing import NDArray
 
 from railsight.errors import InputError
 
-__all__ = ["RasterMeta", "WindowReader", "raster_meta"]
+__all__ = ["DSM_NODATA", "RasterMeta", "WindowReader", "raster_meta", "write_quicklook"]
+
+#: Nodata value of an ortho's dsm.tif (the ortho stage's and the chunks' mosaic).
+DSM_NODATA = -9999.0
 
 
 @dataclass(frozen=True)
@@ -165,3 +168,28 @@ class WindowReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def write_quicklook(ortho: Path, out: Path, size: int) -> None:
+    """Write a downsampled PNG of an RGBA ortho, read through its overviews (memory stays small).
+
+    Parameters
+    ----------
+    ortho
+        An RGBA GeoTIFF (``ortho.tif``).
+    out
+        The PNG to write (nothing is written if OpenCV cannot encode it).
+    size
+        Longest side of the PNG (px); an ortho smaller than that keeps its size.
+    """
+    import cv2
+    import rasterio
+
+    with rasterio.open(ortho) as src:
+        f = max(1.0, max(src.width, src.height) / size)
+        w, h = max(1, int(round(src.width / f))), max(1, int(round(src.height / f)))
+        data = src.read(out_shape=(4, h, w), resampling=rasterio.enums.Resampling.average)
+    bgra = np.moveaxis(data[[2, 1, 0, 3]], 0, 2)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgra))
+    if ok:
+        out.write_bytes(buf.tobytes())

@@ -19,8 +19,9 @@ OUT_DIR``, any georeferenced orthophoto, a drone's included) and writes into
 ``detect.json``
     Settings used, counts, gauge statistics, timings and warnings.
 
-Corridor-scale runs detect chunk by chunk; :func:`merge_chunk_detections`
-then joins the chunks' ``rails.gpkg`` into one with the same layers
+Corridor-scale runs detect chunk by chunk;
+:func:`railsight.stages.merge.detect.merge_chunk_detections` then joins
+the chunks' ``rails.gpkg`` into one with the same layers
 (:mod:`railsight.core.seams`: clipped to each chunk's core, tracks matched
 and rails spliced across the seams, chainage and defects along the merged
 centre lines) and records in ``detect.json`` how far the independently
@@ -45,7 +46,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,13 +61,14 @@ from railsight.core import track as tc
 from railsight.errors import InputError, ParameterError, ProjectError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
 from railsight.io.geotiff import OrthoReader
-from railsight.io.gpkg import Layer, line_layer, point_layer, read_polygons, write_gpkg
-from railsight.pipeline import NullProgress, Progress, Stage, StageResult
+from railsight.io.gpkg import read_polygons, write_gpkg
+from railsight.io.rails_gpkg import quicklook, rails_layers
+from railsight.pipeline import NullProgress, Progress, Stage, StageResult, merge_hook
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "merge_chunk_detections", "run", "vectors_of", "write_outputs"]
+__all__ = ["STAGE", "DetectionResult", "detect_file", "detect_rails", "run", "vectors_of", "write_outputs"]
 
 _TRACK_CLASSES = {"track", "rail", "rails", "1", "true", "yes"}
 _OTHER_CLASSES = {"non-track", "nontrack", "non_track", "other", "background", "0", "false", "no"}
@@ -653,72 +654,9 @@ def vectors_of(res: DetectionResult) -> sm.TrackVectors:
     return out
 
 
-def _line_length(xy: NDArray[np.float64]) -> float:
-    return round(float(np.sum(np.hypot(*np.diff(np.asarray(xy, float)[:, :2], axis=0).T))), 3)
-
-
-def _layers(vec: sm.TrackVectors) -> list[Layer]:
-    """The four layers of ``rails.gpkg`` (typed, written even when empty)."""
-
-    def lines(name: str, geoms: list[NDArray[np.float64]], attrs: dict[str, Any]) -> Layer:
-        typed = {k: np.asarray(v, dtype=object if k in ("side", "status") else (np.int64 if k == "track_id" else np.float64)) for k, v in attrs.items()}
-        layer = line_layer(name, geoms, typed)
-        layer.geometry_type = "LineString"
-        return layer
-
-    g = vec.gauge
-    gauge = point_layer(
-        "gauge", np.asarray(g.xy[:, 0], float), np.asarray(g.xy[:, 1], float),
-        attributes={
-            "track_id": np.asarray(g.track_id, np.int64), "chainage_m": np.round(np.asarray(g.chainage_m, float), 3),
-            "gauge_mm": np.round(np.asarray(g.gauge_mm, float), 2), "deviation_mm": np.round(np.asarray(g.deviation_mm, float), 2),
-            "status": np.asarray(g.status, dtype=object),
-        },
-    )
-    gauge.geometry_type = "Point"
-    r, c, d = vec.rails, vec.centerlines, vec.defects
-    return [
-        lines("rails", [x.coords for x in r], {
-            "track_id": [x.track_id for x in r], "side": [x.side for x in r], "length_m": [_line_length(x.coords) for x in r],
-        }),
-        lines("centerlines", [x.coords for x in c], {"track_id": [x.track_id for x in c], "length_m": [_line_length(x.coords) for x in c]}),
-        gauge,
-        lines("defects", [x.coords for x in d], {
-            "track_id": [x.track_id for x in d], "from_m": [round(x.from_m, 3) for x in d], "to_m": [round(x.to_m, 3) for x in d],
-            "max_deviation_mm": [round(x.max_deviation_mm, 2) for x in d], "status": [x.status for x in d],
-        }),
-    ]
-
-
-def quicklook(reader: OrthoReader, vec: sm.TrackVectors, max_side: int = 1600) -> bytes:
-    """PNG bytes of the decimated ortho with rails (left red, right blue), centre lines and defects drawn."""
-    rgb, valid, scale = reader.read_overview(max_side)
-    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    img[~valid] = (40, 40, 40)
-    inv = ~reader.info.transform
-
-    def px(xy: NDArray[np.float64]) -> NDArray[np.int32]:
-        xy = np.asarray(xy, float)
-        cols = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c
-        rows = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f
-        # Overview pixel centres: full-resolution edges / scale, minus half a pixel; cv2's 4 fractional bits.
-        return (np.stack([cols / scale - 0.5, rows / scale - 0.5], axis=1) * 16).round().astype(np.int32)
-
-    thick = max(1, int(round(min(img.shape[:2]) / 400)))
-    for rail in vec.rails:
-        colour = (40, 40, 235) if rail.side == "left" else (235, 90, 40)
-        cv2.polylines(img, [px(rail.coords)], False, colour, thick, cv2.LINE_AA, shift=4)
-    for cl in vec.centerlines:
-        cv2.polylines(img, [px(cl.coords)], False, (40, 220, 240), max(1, thick // 2), cv2.LINE_AA, shift=4)
-    for d in vec.defects:
-        cv2.polylines(img, [px(d.coords)], False, (220, 40, 220), 3 * thick, cv2.LINE_AA, shift=4)
-    ok, data = cv2.imencode(".png", img)
-    if not ok:  # pragma: no cover - OpenCV always encodes PNG
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
-
-
 # --------------------------------------------------------------------------- the debug panel
+
+
 def _debug_centre(reader: OrthoReader, res: DetectionResult) -> NDArray[np.float64]:
     """Where to look: the middle of the first track, else of the first unpaired rail, else of the ortho's data."""
     if res.tracks:
@@ -877,7 +815,7 @@ def write_outputs(
     """Write rails.gpkg, quicklook.png and detect.json (and with ``debug`` debug.png) into ``out_dir`` (each atomically)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     vec = vectors_of(res)
-    gpkg = write_gpkg(out_dir / "rails.gpkg", _layers(vec), res.crs)
+    gpkg = write_gpkg(out_dir / "rails.gpkg", rails_layers(vec), res.crs)
     png = write_bytes_atomic(out_dir / "quicklook.png", quicklook(reader, vec))
     js = write_json_atomic(out_dir / "detect.json", _summary(res, settings, line_speed_kph, reader.path))
     out = [gpkg, png, js]
@@ -937,190 +875,6 @@ def _brief(res: DetectionResult) -> dict[str, Any]:
     }
 
 
-# --------------------------------------------------------------------------- chunked runs: the merge
-def _chunk_vectors(path: Path, crs: str) -> sm.TrackVectors:
-    """One chunk's ``rails.gpkg`` as vector records (no ``rails`` layer: the chunk found nothing)."""
-    from railsight.io.layers import layer_names, read_layer
-
-    if not path.is_file():
-        raise ProjectError(f"{path}: no detection for this chunk", hint="run detect on every chunk before merging")
-    names = layer_names(path)
-    if not names:
-        read_layer(path, "rails", crs)  # raises the reader's own message for an unreadable file
-    if "rails" not in names:
-        return sm.TrackVectors()
-
-    def layer(name: str, fields: tuple[str, ...]) -> tuple[list[Any], dict[str, NDArray[Any]]]:
-        if name not in names:
-            return [], {}
-        lay = read_layer(path, name, crs)
-        missing = [f for f in fields if f not in lay.attributes]
-        if missing:
-            raise InputError(f"{path}: layer {name!r} lacks field(s) {', '.join(missing)}", hint="rerun detect on this chunk")
-        return list(lay.geometries), {k: np.asarray(v) for k, v in lay.attributes.items()}
-
-    def parts(geom: Any) -> list[NDArray[np.float64]]:
-        import shapely
-
-        return [shapely.get_coordinates(p) for p in shapely.get_parts(geom) if p is not None and not p.is_empty and len(p.coords) >= 2]
-
-    out = sm.TrackVectors()
-    geoms, at = layer("rails", ("track_id", "side"))
-    for g, t, side in zip(geoms, at.get("track_id", []), at.get("side", []), strict=True):
-        out.rails += [sm.RailLine(xy, int(t), str(side)) for xy in parts(g)]
-    geoms, at = layer("centerlines", ("track_id",))
-    for g, t in zip(geoms, at.get("track_id", []), strict=True):
-        out.centerlines += [sm.CentreLine(xy, int(t)) for xy in parts(g)]
-    geoms, at = layer("gauge", ("track_id", "chainage_m", "gauge_mm", "deviation_mm", "status"))
-    if geoms:
-        import shapely
-
-        out.gauge = sm.GaugeTable(
-            shapely.get_coordinates(np.asarray(geoms, dtype=object)).reshape(-1, 2), at["track_id"].astype(np.int64),
-            at["chainage_m"].astype(float), at["gauge_mm"].astype(float), at["deviation_mm"].astype(float),
-            at["status"].astype(object),
-        )
-    return out
-
-
-def _r(value: float | None, digits: int = 1) -> float | None:
-    return None if value is None or not math.isfinite(value) else round(float(value), digits)
-
-
-def _seam_summary(seam: sm.SeamStats) -> dict[str, Any]:
-    offs = np.abs(seam.offsets_mm)
-    return {
-        "seam": seam.index,
-        "chunks": list(seam.chunks),
-        "chainage_m": round(seam.chainage_m, 2),
-        "tracks_matched": len(seam.matched),
-        "tracks_ended": seam.ended,
-        "tracks_started": seam.started,
-        "offset_median_abs_mm": _r(float(np.median(offs))) if offs.size else None,
-        "offset_max_abs_mm": _r(float(offs.max())) if offs.size else None,
-        "tracks": [
-            {
-                "track_id": t.track_id,
-                "chunk_track_ids": list(t.tracks),
-                "centre_offset_at_cut_mm": _r(t.centre_at_cut_mm),
-                "rails": [
-                    {
-                        "side": s.side, "offset_at_cut_mm": _r(s.at_cut_mm), "overlap_median_mm": _r(s.overlap_median_mm),
-                        "overlap_rms_mm": _r(s.overlap_rms_mm), "overlap_m": round(s.overlap_m, 2),
-                    }
-                    for s in t.sides
-                ],
-            }
-            for t in seam.matched
-        ],
-    }
-
-
-def merge_chunk_detections(
-    chunk_gpkgs: Sequence[Path],
-    cores: Sequence[Any],
-    path_xy: NDArray[np.float64],
-    out_dir: Path,
-    crs: str,
-    settings: Settings,
-    ortho: Path | None = None,
-) -> StageResult:
-    """Merge the chunks' ``rails.gpkg`` into one ``rails.gpkg`` in ``out_dir``, rails joined across the seams.
-
-    Parameters
-    ----------
-    chunk_gpkgs
-        Each chunk's ``detect/rails.gpkg``, in travel order (a file without a
-        ``rails`` layer: the chunk found nothing).
-    cores
-        Each chunk's core polygon (shapely, project CRS); neighbours share their cut line.
-    path_xy
-        ``(n, 2)`` camera path ``(e, n)`` in travel order.
-    out_dir
-        Folder for ``rails.gpkg``, ``detect.json`` and (with ``ortho``)
-        ``quicklook.png``; written whole or not at all (an existing one is replaced).
-    crs
-        The project CRS; every chunk's layers must be in it.
-    settings
-        The project settings (``detect``: gauge step, ``seam_tolerance_m``,
-        ``seam_taper_m``, ``link_gap_m``; ``project.line_speed_kph``).
-    ortho
-        The merged orthophoto to draw the quicklook on.
-
-    Returns
-    -------
-    StageResult
-        The written paths, warnings (tracks that end at a seam without a
-        partner, defects) and a brief summary.
-
-    Raises
-    ------
-    ProjectError
-        A chunk's ``rails.gpkg`` is missing.
-    InputError, FormatError
-        A chunk's file is unreadable, in another CRS, or lacks a field; a bad ortho.
-    ParameterError
-        Chunks and cores differ in number, or neighbouring cores share no edge.
-    """
-    from shapely.geometry import Polygon
-
-    t0 = time.perf_counter()
-    st = settings.detect
-    out_dir = Path(out_dir)
-    paths = [Path(p) for p in chunk_gpkgs]
-    for i, core in enumerate(cores):
-        if not isinstance(core, Polygon) or core.is_empty or not core.is_valid:
-            raise ParameterError(f"core {i}: not a valid polygon", hint="each chunk's core is a shapely Polygon in the project CRS")
-    if ortho is not None and not Path(ortho).is_file():
-        raise InputError(f"{ortho}: no such orthophoto", hint="give the merged ortho, or none for no quicklook")
-    chunks = [_chunk_vectors(p, crs) for p in paths]
-    res = sm.merge_detections(
-        chunks, cores, path_xy, gauge_step_m=st.gauge_step_m, tolerance_m=st.seam_tolerance_m,
-        link_gap_m=st.link_gap_m, taper_m=st.seam_taper_m,
-    )
-    vec = res.vectors
-    warnings = list(res.warnings)
-    if vec.defects:
-        warnings.append(f"{len(vec.defects)} gauge defect stretch(es) out of tolerance for {settings.project.line_speed_kph:g} km/h")
-    dev = np.asarray(vec.gauge.deviation_mm, float)
-    offs = np.abs(np.concatenate([s.offsets_mm for s in res.seams])) if res.seams else np.zeros(0)
-    tracks = len(res.members)
-    length = float(sum(_line_length(c.coords) for c in vec.centerlines))
-    summary: dict[str, Any] = {
-        "merged_from": [str(p) for p in paths],
-        "ortho": str(ortho) if ortho is not None else None,
-        "crs": crs,
-        "method": st.method,
-        "line_speed_kph": settings.project.line_speed_kph,
-        "chunks": len(paths),
-        "tracks": tracks,
-        "rail_lines": len(vec.rails),
-        "track_length_m": round(length, 3),
-        "gauge_points": int(dev.size),
-        "gauge_deviation_mean_mm": _r(float(dev.mean()), 2) if dev.size else None,
-        "gauge_deviation_max_abs_mm": _r(float(np.abs(dev).max()), 2) if dev.size else None,
-        "defects": len(vec.defects),
-        "seam_offset_median_abs_mm": _r(float(np.median(offs))) if offs.size else None,
-        "seam_offset_max_abs_mm": _r(float(offs.max())) if offs.size else None,
-        "seams": [_seam_summary(s) for s in res.seams],
-        "track_members": {str(g): [list(n) for n in nodes] for g, nodes in res.members.items()},
-        "warnings": warnings,
-        "settings": st.model_dump(mode="json"),
-    }
-    with atomic_dir(out_dir) as tmp:
-        outputs = [out_dir / "rails.gpkg", out_dir / "detect.json"]
-        write_gpkg(tmp / "rails.gpkg", _layers(vec), crs)
-        if ortho is not None:
-            with OrthoReader(ortho, reproject_to=st.reproject_crs) as reader:
-                write_bytes_atomic(tmp / "quicklook.png", quicklook(reader, vec))
-            outputs.append(out_dir / "quicklook.png")
-        summary["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
-        write_json_atomic(tmp / "detect.json", summary)
-    log.info("merged %d chunk(s): %d track(s), %d rail line(s), %d defect stretch(es)", len(paths), tracks, len(vec.rails), len(vec.defects))
-    brief = {"tracks": tracks, "track_length_m": round(length, 2), "defects": len(vec.defects), "seconds": summary["timings_s"]["total_s"]}
-    return StageResult(outputs, warnings, brief)
-
-
 # --------------------------------------------------------------------------- the stage
 def _ortho_path(project: Project) -> Path:
     return project.stage_dir("ortho") / "ortho.tif"
@@ -1139,18 +893,9 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Detect rails and gauge on the project's orthophoto into ``detect/``.
 
-    In a project mapped in chunks, join the chunks' rails across the seams
-    instead (:func:`merge_chunk_detections`).
+    In a project mapped in chunks the pipeline joins the chunks' rails
+    across the seams instead (:mod:`railsight.stages.merge.detect`).
     """
-    from railsight.stages.chunks import chunk_plan, chunk_results, read_cores
-
-    if chunk_plan(project, settings) is not None:
-        cores, path_xy = read_cores(project, settings.project.crs)
-        done = [r for r in chunk_results(project) if r.status == "done"]
-        return merge_chunk_detections(
-            [r.root / "detect" / "rails.gpkg" for r in done], [cores[r.index] for r in done], path_xy,
-            project.stage_dir(STAGE.folder), settings.project.crs, settings, ortho=_ortho_path(project),
-        )
     ortho = _ortho_path(project)
     if not ortho.is_file():
         raise ProjectError(f"{ortho}: no orthophoto", hint=f"run 'railsight run {project.root} --until ortho' first")
@@ -1163,14 +908,9 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs, list(res.warnings), _brief(res))
 
 
-def _applies(project: Project, settings: Settings) -> str | None:
-    """No orthophoto (no georeferenced model), nothing to detect in; an ortho already in place is used."""
-    from railsight.stages.ortho import STAGE as ORTHO
-
-    if _ortho_path(project).is_file():
-        return None
-    reason = ORTHO.applies(project, settings)
-    return f"no orthophoto ({reason})" if reason else None
+def _has_ortho(project: Project) -> bool:
+    """An ortho already in place is used (whether or not the pipeline made it)."""
+    return _ortho_path(project).is_file()
 
 
 STAGE = Stage(
@@ -1182,5 +922,9 @@ STAGE = Stage(
     reads=("ortho/ortho.tif", "chunks/summary.json", "chunks/cores.gpkg"),
     inputs=_inputs,
     run=run,
-    applies=_applies,
+    # No orthophoto (no georeferenced model), nothing to detect in.
+    needs=("ortho",),
+    present=_has_ortho,
+    needs_reason="no orthophoto ({reason})",
+    merge=merge_hook("railsight.stages.merge.detect"),
 )

@@ -84,11 +84,11 @@ from railsight.io.atomic import atomic_dir
 from railsight.io.camera_json import read_camera_json
 from railsight.io.table import csv_text
 from railsight.pipeline import Progress, Stage, StageResult
-from railsight.project import Project
+from railsight.project import Project, camera_path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "camera_path", "run", "with_overlap"]
+__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "run", "with_overlap"]
 
 KEYFRAMES_COLUMNS = ("frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers")
 MIN_FRAMES = 2
@@ -111,16 +111,6 @@ def with_overlap(settings: Settings, overlap: float) -> Settings:
         )
     section = KeyframesSettings.model_validate({**settings.keyframes.model_dump(), "overlap": float(overlap)})
     return settings.model_copy(update={"keyframes": section})
-
-
-def camera_path(project: Project, settings: Settings) -> Path | None:
-    """The lens to undistort with: the calibrate stage's, else ``inputs.camera``, else None."""
-    calibrated = project.stage_dir("calibration") / "camera.json"
-    if calibrated.is_file():
-        return calibrated
-    if settings.inputs.camera:
-        return project.resolve(settings.inputs.camera)
-    return None
 
 
 # --------------------------------------------------------------------------- frames.csv
@@ -898,14 +888,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
 
 
-def _applies(project: Project, settings: Settings) -> str | None:
-    from railsight.stages.chunks import chunk_plan
-
-    if chunk_plan(project, settings) is not None:
-        return "the corridor is mapped in chunks: key frames are chosen per chunk (chunks/)"
-    return None
-
-
 STAGE = Stage(
     name="keyframes",
     folder="keyframes",
@@ -916,5 +898,6 @@ STAGE = Stage(
     reads=("calibration/camera.json", "ingest/frames.csv", "ingest/ingest.json"),
     inputs=_inputs,
     run=run,
-    applies=_applies,
+    # No merge hook: in a project mapped in chunks the stage does not apply.
+    in_chunks="key frames are chosen per chunk (chunks/)",
 )

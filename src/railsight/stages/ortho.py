@@ -59,7 +59,7 @@ field edge) are smoothed over about ``ortho.ground_cell_m``.
 A GSD finer than half the median best footprint (the images hold no more
 detail) gives a warning naming the finest sensible one.
 
-Chunked runs: :func:`mosaic_chunks` mosaics the chunks' ``ortho.tif`` and
+Chunked runs: :func:`railsight.stages.merge.ortho.mosaic_chunks` mosaics the chunks' ``ortho.tif`` and
 ``dsm.tif`` (one pixel grid, so integer offsets and no resampling) into the same
 four outputs, tile by tile; each pixel comes from the chunk whose core holds it,
 else from the nearest neighbour with data (:mod:`railsight.core.mosaic`), and
@@ -76,7 +76,6 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,15 +99,14 @@ from railsight.core.true_ortho import RailOccluder, View, footprints, mask_feath
 from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.colmap_model import read_keyframes_csv
-from railsight.pipeline import Progress, Stage, StageResult
+from railsight.io.rasters import DSM_NODATA, write_quicklook
+from railsight.pipeline import Progress, Stage, StageResult, merge_hook
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DSM_NODATA", "STAGE", "mosaic_chunks", "require_reconstruction", "run", "with_gsd"]
+__all__ = ["STAGE", "require_reconstruction", "run", "with_gsd"]
 
-#: Nodata value of dsm.tif.
-DSM_NODATA = -9999.0
 #: COLMAP pixel coordinates = OpenCV pixel coordinates + this (see the reconstruct stage).
 COLMAP_PIXEL_OFFSET = 0.5
 
@@ -485,10 +483,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         Nothing to project (no motion, no points in the corridor).
     """
     from railsight.io.cog import CogWriter, RasterSpec
-    from railsight.stages.chunks import chunk_plan
 
-    if chunk_plan(project, settings) is not None:
-        return _mosaic_project_chunks(project, settings)
     started = time.time()
     cfg = settings.ortho
     if not (math.isfinite(cfg.gsd_m) and cfg.gsd_m > 0):
@@ -577,7 +572,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 fp_sum += fp
             tf = time.time()
         clock["finish_cogs_s"] = time.time() - tf
-        _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
+        write_quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
         t_tiles = time.time() - t0
         seconds = time.time() - started
         length = s_range[1] - s_range[0]
@@ -611,47 +606,13 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
 
 
-def _quicklook(ortho: Path, out: Path, size: int) -> None:
-    """A downsampled PNG of the ortho, read through its overviews (memory stays small)."""
-    import rasterio
-
-    with rasterio.open(ortho) as src:
-        f = max(1.0, max(src.width, src.height) / size)
-        w, h = max(1, int(round(src.width / f))), max(1, int(round(src.height / f)))
-        data = src.read(out_shape=(4, h, w), resampling=rasterio.enums.Resampling.average)
-    bgra = np.moveaxis(data[[2, 1, 0, 3]], 0, 2)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgra))
-    if ok:
-        out.write_bytes(buf.tobytes())
-
-
 def _inputs(project: Project, settings: Settings) -> list[Path]:
     return []
 
 
-def _mosaic_project_chunks(project: Project, settings: Settings) -> StageResult:
-    """``ortho/`` of a project mapped in chunks: the mosaic of the chunks' orthos."""
-    from railsight.stages.chunks import chunk_results, read_cores
-
-    cores, _ = read_cores(project, settings.project.crs)
-    mapped = [r for r in chunk_results(project) if cores[r.index] is not None]  # chunks with positions
-    _written, warnings, summary = mosaic_chunks(
-        [r.root / "ortho" / "ortho.tif" for r in mapped], [cores[r.index] for r in mapped], project.stage_dir(STAGE.folder), settings
-    )
-    return StageResult(outputs=[project.stage_dir(STAGE.folder)], warnings=warnings, summary=summary)
-
-
-def _applies(project: Project, settings: Settings) -> str | None:
-    """No georeferenced model (no GNSS), no orthophoto; a reconstruction already in place is used."""
-    from railsight.stages.chunks import chunk_plan
-    from railsight.stages.reconstruct import STAGE as RECONSTRUCT
-
-    if chunk_plan(project, settings) is not None:
-        return None  # the chunks' orthos are mosaicked
-    if (project.stage_dir("reconstruction") / "georef.json").is_file():
-        return None
-    reason = RECONSTRUCT.applies(project, settings)
-    return f"no reconstruction ({reason})" if reason else None
+def _reconstructed(project: Project) -> bool:
+    """A reconstruction already in place is used (whether or not the pipeline made it)."""
+    return (project.stage_dir("reconstruction") / "georef.json").is_file()
 
 
 STAGE = Stage(
@@ -662,323 +623,9 @@ STAGE = Stage(
     after=("reconstruct", "keyframes", "chunks"),
     inputs=_inputs,
     run=run,
-    applies=_applies,
+    # No georeferenced model (no GNSS), no orthophoto.
+    needs=("reconstruct",),
+    present=_reconstructed,
+    needs_reason="no reconstruction ({reason})",
+    merge=merge_hook("railsight.stages.merge.ortho"),
 )
-
-
-# --------------------------------------------------------------------------- chunked runs: the mosaic
-
-
-@dataclass
-class _Chunk:
-    index: int
-    ortho: Path
-    dsm: Path | None
-    col: int = 0  # offset in the mosaic grid
-    row: int = 0
-    width: int = 0
-    height: int = 0
-    dsm_nodata: float = DSM_NODATA
-    ortho_px: int = 0
-    dsm_px: int = 0
-
-
-def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[list[_Chunk], str, Any]:
-    """The chunks whose ortho exists, checked to share one CRS, band layout and pixel grid."""
-    from railsight.core.mosaic import align_grids
-    from railsight.io.rasters import raster_meta
-
-    chunks: list[_Chunk] = []
-    metas = []
-    for i, path in enumerate(chunk_orthos):
-        path = Path(path)
-        if not path.is_file():
-            warnings.append(f"{path}: missing (the chunk failed?); its core is filled from its neighbours where they have data")
-            continue
-        meta = raster_meta(path)
-        if meta.count != 4 or meta.dtype != "uint8":
-            raise InputError(f"{path}: {meta.count} band(s) of {meta.dtype}; a chunk ortho is RGBA uint8", hint="rerun the chunk's ortho stage")
-        dsm_path: Path | None = path.with_name("dsm.tif")
-        nodata = DSM_NODATA
-        if not dsm_path.is_file():
-            warnings.append(f"{dsm_path}: missing; the mosaic's DSM takes this chunk's core from its neighbours")
-            dsm_path = None
-        else:
-            dmeta = raster_meta(dsm_path)
-            if dmeta.count != 1 or (dmeta.width, dmeta.height) != (meta.width, meta.height) or dmeta.transform != meta.transform:
-                raise InputError(f"{dsm_path}: not one band on the grid of {path}", hint="rerun the chunk's ortho stage")
-            nodata = DSM_NODATA if dmeta.nodata is None else dmeta.nodata
-        if metas and meta.crs_wkt != metas[0].crs_wkt:
-            from pyproj import CRS
-
-            if meta.crs_wkt is None or metas[0].crs_wkt is None or CRS.from_wkt(meta.crs_wkt) != CRS.from_wkt(metas[0].crs_wkt):
-                raise ProcessingError(
-                    f"{path}: CRS {meta.crs}, but {metas[0].path} is in {metas[0].crs}; chunks must share the project CRS",
-                    hint="rerun the chunks with one project.crs",
-                )
-        metas.append(meta)
-        chunks.append(_Chunk(i, path, dsm_path, dsm_nodata=nodata, width=meta.width, height=meta.height))
-    if not chunks:
-        raise ProcessingError("no chunk has an ortho.tif; nothing to mosaic", hint="check the chunks' logs: every chunk's ortho failed")
-    if metas[0].crs is None:
-        raise InputError(f"{metas[0].path}: has no CRS", hint="rerun the chunk's ortho stage")
-    grid, offsets = align_grids([str(m.path) for m in metas], [m.transform for m in metas], [(m.width, m.height) for m in metas])
-    for c, (col, row) in zip(chunks, offsets, strict=True):
-        c.col, c.row = col, row
-    return chunks, metas[0].crs, grid
-
-
-@dataclass
-class _Overlap:
-    """Where two neighbouring chunks both have ortho data, gathered tile by tile: pixel count, box, centre."""
-
-    n: int = 0
-    col0: int = 1 << 62
-    row0: int = 1 << 62
-    col1: int = -1
-    row1: int = -1
-    sum_col: float = 0.0
-    sum_row: float = 0.0
-
-    def add(self, both: NDArray[np.bool_], col: int, row: int) -> None:
-        rows, cols = np.nonzero(both)
-        if not len(rows):
-            return
-        self.n += len(rows)
-        self.col0, self.col1 = min(self.col0, col + int(cols.min())), max(self.col1, col + int(cols.max()))
-        self.row0, self.row1 = min(self.row0, row + int(rows.min())), max(self.row1, row + int(rows.max()))
-        self.sum_col += float(cols.sum()) + col * len(cols)
-        self.sum_row += float(rows.sum()) + row * len(rows)
-
-    def window(self, side: int) -> tuple[int, int, int, int]:
-        """``(col, row, w, h)``: the box of the common area, cut to ``side`` around its centre."""
-        cc, cr = int(self.sum_col / self.n), int(self.sum_row / self.n)
-        c0, c1 = max(self.col0, cc - side // 2), min(self.col1 + 1, cc + side // 2)
-        r0, r1 = max(self.row0, cr - side // 2), min(self.row1 + 1, cr + side // 2)
-        return c0, r0, c1 - c0, r1 - r0
-
-
-#: Longest side of the window a seam is measured on (px): a few metres of track are plenty.
-SEAM_WINDOW_PX = 768
-
-
-def _seam(a: _Chunk, b: _Chunk, overlap: _Overlap, grid: Any, reader: Any) -> dict[str, Any]:
-    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_check`) around the middle of their common area."""
-    from railsight.core.mosaic import seam_check
-
-    out: dict[str, Any] = {"chunks": [a.index, b.index], "window": None}
-    if overlap.n == 0:
-        return out | seam_check(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool), grid.gsd).as_dict()
-    col, row, w, h = overlap.window(SEAM_WINDOW_PX)
-    out["window"] = [int(col), int(row), int(w), int(h)]
-    ra = reader.read(a.ortho, col - a.col, row - a.row, w, h)
-    rb = reader.read(b.ortho, col - b.col, row - b.row, w, h)
-    valid = (ra[3] > 0) & (rb[3] > 0)
-    grey_a = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(ra[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
-    grey_b = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rb[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
-    da = db = dv = None
-    if a.dsm is not None and b.dsm is not None:
-        da = reader.read(a.dsm, col - a.col, row - a.row, w, h, fill=a.dsm_nodata)[0]
-        db = reader.read(b.dsm, col - b.col, row - b.row, w, h, fill=b.dsm_nodata)[0]
-        dv = (da != a.dsm_nodata) & (db != b.dsm_nodata) & np.isfinite(da) & np.isfinite(db)
-    return out | seam_check(grey_a, grey_b, valid, grid.gsd, da, db, dv).as_dict()
-
-
-def mosaic_chunks(
-    chunk_orthos: Sequence[Path], cores: Sequence[Any], out_dir: Path, settings: Settings,
-) -> tuple[list[Path], list[str], dict[str, Any]]:
-    """Mosaic the chunks' orthos and DSMs into one ``ortho.tif`` + ``dsm.tif`` in ``out_dir``, tile by tile.
-
-    Each mosaic pixel takes the value of the chunk whose core holds its centre
-    where that chunk has data, else of the neighbour (nearest core first) that
-    has, else no data (:func:`railsight.core.mosaic.select_sources`); pixels
-    outside every core are no data.  The chunks must share one pixel grid
-    (same CRS and GSD, cell edges in phase): no resampling.  For each pair of
-    neighbouring chunks the seam check measures their shift and DSM height
-    difference where both have data.
-
-    Memory stays flat: only the windows of the chunks whose rasters meet the
-    tile being written are read, at most a few files are open at once, and the
-    two COGs are written block by block (:class:`railsight.io.cog.CogWriter`).
-
-    Parameters
-    ----------
-    chunk_orthos
-        Each chunk's ``ortho.tif`` (its ``dsm.tif`` beside it), in travel order;
-        a missing file (the chunk failed) is skipped with a warning.
-    cores
-        The chunks' core polygons (shapely, project CRS), same order.
-    out_dir
-        Folder to write (replaced atomically): ``ortho.tif``, ``dsm.tif``,
-        ``quicklook.png``, ``ortho.json``.
-    settings
-        ``ortho.tile_px`` (blocks), ``ortho.quicklook_px``, ``ortho.seam_tolerance_m``.
-
-    Returns
-    -------
-    written
-        The four files written.
-    warnings
-        Missing chunks, seams beyond tolerance, a GSD other than ``ortho.gsd_m``.
-    summary
-        Grid, pixel counts, worst seam, seconds.
-
-    Raises
-    ------
-    ProcessingError
-        No chunk has an ortho; chunks on different CRSs or grids (GSD, phase).
-    InputError
-        A chunk raster that is unreadable or not an ortho / DSM.
-    """
-    from railsight.core.mosaic import owner_raster, select_sources, tiles_over_cores
-    from railsight.io.cog import CogWriter, RasterSpec
-    from railsight.io.rasters import WindowReader
-
-    started = time.time()
-    cfg = settings.ortho
-    if len(chunk_orthos) != len(cores):
-        raise ValueError(f"{len(chunk_orthos)} chunk orthos but {len(cores)} cores")
-    if cfg.tile_px % 16:
-        raise ParameterError(f"ortho.tile_px {cfg.tile_px}: must be a multiple of 16 (a GeoTIFF block)", hint="e.g. 512")
-    warnings: list[str] = []
-    chunks, crs, grid = _chunk_inputs(chunk_orthos, warnings)
-    if abs(grid.gsd - cfg.gsd_m) > 1e-6 * cfg.gsd_m:
-        warnings.append(f"the chunk orthos have a GSD of {grid.gsd:g} m, not ortho.gsd_m {cfg.gsd_m:g} m; the mosaic keeps theirs")
-    by_index = {c.index: c for c in chunks}
-    tile = cfg.tile_px
-    tiles = tiles_over_cores(grid, cores, tile)
-    import shapely
-
-    tree = shapely.STRtree([c if c is not None else shapely.Point() for c in cores])
-    for c in cores:
-        if c is not None:
-            shapely.prepare(c)  # many contains(tile) tests
-    o_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], tile)
-    d_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 1, "float32", DSM_NODATA, ["gray"], tile)
-    rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
-    ortho_px = dsm_px = filled_px = 0
-    overlaps: dict[tuple[int, int], _Overlap] = {}
-    core_filled = np.zeros(len(cores), np.int64)  # per core: ortho pixels taken from another chunk
-    written = 0
-    t0 = time.time()
-    import rasterio
-
-    from railsight.io.cog import GDAL_CACHE_MB
-
-    # One bounded GDAL block cache for the reads too (its default is a share of the machine's memory).
-    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
-        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
-            for col, row, w, h in tiles:
-                hit = (rects[:, 0] < col + w) & (rects[:, 2] > col) & (rects[:, 1] < row + h) & (rects[:, 3] > row)
-                cands = [chunks[k] for k in np.nonzero(hit)[0]]
-                if not cands:
-                    continue
-                transform = grid.window_transform(col, row)
-                box = shapely.box(*grid.window_bounds(col, row, w, h))
-                near = sorted(int(i) for i in tree.query(box, predicate="intersects"))
-                inside = [i for i in near if cores[i].contains(box)]
-                if inside:
-                    owner = np.full((h, w), inside[0], np.int32)  # the tile lies in one core: no rasterizing
-                else:
-                    owner = owner_raster(cores, near, transform, (h, w))
-                    if not (owner >= 0).any():
-                        continue
-                rgba = [reader.read(c.ortho, col - c.col, row - c.row, w, h) for c in cands]
-                valid = [r[3] > 0 for r in rgba]
-                src = select_sources(owner, [c.index for c in cands], valid, cores, transform)
-                for k in range(len(cands) - 1):
-                    for m in range(k + 1, len(cands)):
-                        pair = (cands[k].index, cands[m].index)
-                        if pair[1] == pair[0] + 1:
-                            overlaps.setdefault(pair, _Overlap()).add(valid[k] & valid[m], col, row)
-                with_dsm = [c for c in cands if c.dsm is not None]
-                dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]  # type: ignore[arg-type]
-                dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
-                dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores, transform)
-                n_o = int((src >= 0).sum())
-                n_d = int((dsrc >= 0).sum())
-                if n_o == 0 and n_d == 0:
-                    continue  # left sparse: no data
-                out = np.zeros((4, h, w), np.uint8)
-                dsm = np.full((h, w), DSM_NODATA, np.float32)
-                for c, r in zip(cands, rgba, strict=True):
-                    sel = src == c.index
-                    n = int(np.count_nonzero(sel))
-                    if n == h * w:
-                        out = r
-                    elif n:
-                        np.copyto(out, r, where=sel[None])
-                    c.ortho_px += n
-                for c, d in zip(with_dsm, dsms, strict=True):
-                    sel = dsrc == c.index
-                    n = int(np.count_nonzero(sel))
-                    if n:
-                        np.copyto(dsm, d, where=sel)
-                    c.dsm_px += n
-                ortho_px += n_o
-                dsm_px += n_d
-                filled = (src >= 0) & (src != owner)
-                if filled.any():
-                    core_filled += np.bincount(owner[filled], minlength=len(cores))
-                    filled_px += int(np.count_nonzero(filled))
-                ortho_w.write(col, row, out)
-                dsm_w.write(col, row, dsm)
-                written += 1
-            t_tiles = time.time() - t0
-            tf = time.time()
-        t_finish = time.time() - tf
-        ts = time.time()
-        seams = []
-        tol_mm = cfg.seam_tolerance_m * 1000.0
-        for a, b in zip(chunks, chunks[1:], strict=False):
-            if b.index != a.index + 1:
-                continue  # a chunk between them is missing: they are no neighbours
-            s = _seam(a, b, overlaps.get((a.index, b.index), _Overlap()), grid, reader)
-            seams.append(s)
-            if s["shift_mm"] is None:
-                warnings.append(f"seam {a.ortho} | {b.ortho}: too little common ground to measure ({s['overlap_px']} px)")
-                continue
-            if s["shift_mm"] > tol_mm or (s["dz_median_mm"] is not None and abs(s["dz_median_mm"]) > tol_mm):
-                warnings.append(
-                    f"seam {a.ortho} | {b.ortho}: the chunks disagree by {s['shift_mm']:.0f} mm horizontally and "
-                    f"{s['dz_median_mm'] if s['dz_median_mm'] is not None else float('nan'):.0f} mm in height "
-                    f"(ortho.seam_tolerance_m {cfg.seam_tolerance_m:g}); check their georeferencing (GCPs)"
-                )
-        t_seams = time.time() - ts
-        _quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
-        seconds = time.time() - started
-        shifts = [s["shift_mm"] for s in seams if s["shift_mm"] is not None]
-        dzs = [abs(s["dz_median_mm"]) for s in seams if s["dz_median_mm"] is not None]
-        summary = {
-            "gsd_m": grid.gsd,
-            "width_px": grid.width,
-            "height_px": grid.height,
-            "chunks": len(chunk_orthos),
-            "chunks_missing": len(chunk_orthos) - len(chunks),
-            "tiles": written,
-            "ortho_px": ortho_px,
-            "filled_from_neighbours_px": filled_px,
-            "seam_max_shift_mm": round(max(shifts), 1) if shifts else None,
-            "seam_max_dz_mm": round(max(dzs), 1) if dzs else None,
-            "seconds": round(seconds, 3),
-        }
-        report = {
-            **summary,
-            "crs": crs,
-            "transform": list(grid.transform)[:6],
-            "dsm_nodata": DSM_NODATA,
-            "dsm_px": dsm_px,
-            "sources": [
-                {"chunk": i, "ortho": str(p), "present": i in by_index, "core_filled_from_neighbours_px": int(core_filled[i]),
-                 **({"offset_px": [by_index[i].col, by_index[i].row], "size_px": [by_index[i].width, by_index[i].height],
-                     "ortho_px": by_index[i].ortho_px, "dsm_px": by_index[i].dsm_px, "dsm": str(by_index[i].dsm) if by_index[i].dsm else None}
-                    if i in by_index else {})}
-                for i, p in enumerate(chunk_orthos)
-            ],
-            "seams": seams,
-            "timings": {"tiles_s": round(t_tiles, 3), "finish_cogs_s": round(t_finish, 3), "seams_s": round(t_seams, 3)},
-            "warnings": warnings,
-        }
-        (tmp / "ortho.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    names = ["ortho.tif", "dsm.tif", "quicklook.png", "ortho.json"]
-    return [Path(out_dir) / n for n in names if (Path(out_dir) / n).is_file()], warnings, summary

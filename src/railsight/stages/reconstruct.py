@@ -79,19 +79,20 @@ from numpy.typing import NDArray
 
 from railsight.config import ReconstructSettings, Settings
 from railsight.core.georef import Similarity, fit_similarity_robust, triangulate_point, within_track_span
+from railsight.core.metrics import rms_3d as _rms
 from railsight.core.timesync import GCP_PENDING
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
+from railsight.io.checkpoints import CHECKPOINT_COLUMNS
+from railsight.io.checkpoints import summary_number as _num
 from railsight.io.colmap_model import read_keyframes_csv, write_ply
 from railsight.io.table import csv_text
-from railsight.pipeline import Progress, Stage, StageResult
+from railsight.pipeline import Progress, Stage, StageResult, merge_hook
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHECKPOINT_COLUMNS", "STAGE", "ReconstructInputs", "read_inputs", "run"]
-
-CHECKPOINT_COLUMNS = ("id", "dE", "dN", "dh", "inside")
+__all__ = ["STAGE", "ReconstructInputs", "read_inputs", "run"]
 
 # COLMAP pixel coordinates = OpenCV pixel coordinates + 0.5 (COLMAP's first pixel
 # centre is at (0.5, 0.5)).  Measured on the 10 km/h campaign: with the shift the
@@ -878,15 +879,6 @@ def _georeferenced_by(gcp_report: dict[str, Any]) -> str:
     return base + "+gcp_ba" if adjusted else base
 
 
-def _rms(v: NDArray[np.float64]) -> float:
-    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
-    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan
-
-
-def _num(x: float) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(float(x), 5)
-
-
 @dataclass
 class ReconstructInputs:
     """What the stage reads, checked: key frames, control points, ODM observations, and warnings about them."""
@@ -926,15 +918,11 @@ def read_inputs(project: Project, settings: Settings) -> ReconstructInputs:
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Reconstruct and georeference the key frames; see the module docstring.
 
-    In a project mapped in chunks, gather the chunks' models instead
-    (:func:`merge_chunk_reconstructions`).
+    In a project mapped in chunks the pipeline gathers the chunks' models
+    instead (:mod:`railsight.stages.merge.reconstruct`).
     """
     import pycolmap
 
-    from railsight.stages.chunks import chunk_plan
-
-    if chunk_plan(project, settings) is not None:
-        return merge_chunk_reconstructions(project, settings)
     started = time.time()
     cfg = settings.reconstruct
     kf_dir = project.stage_dir("keyframes")
@@ -1194,120 +1182,12 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
 
 
-def _read_checkpoint_rows(path: Path) -> list[list[str]]:
-    import csv
-
-    with path.open(newline="", encoding="utf-8") as fh:
-        return [[row[c] or "" for c in CHECKPOINT_COLUMNS] for row in csv.DictReader(fh)]
-
-
-def merge_chunk_reconstructions(project: Project, settings: Settings) -> StageResult:
-    """``reconstruction/`` of a project mapped in chunks: the chunks' figures and check points together.
-
-    Each chunk keeps its own model (``chunks/cNNNN/reconstruction/``), tied
-    to the project CRS by its own GNSS positions and GCPs.  A check point
-    seen in two chunks (in their overlap) is taken from the chunk whose core
-    holds it, so each is counted once.  Writes ``summary.json`` (sums and
-    RMS over the chunks, and per chunk its own figures) and
-    ``checkpoints.csv`` (with a ``chunk`` column).
-    """
-    import shapely
-
-    from railsight.io.survey import read_survey_csv
-    from railsight.stages.chunks import chunk_results, read_cores
-
-    crs = settings.project.crs
-    cores, _ = read_cores(project, crs)
-    located: dict[str, Any] = {}
-    if settings.inputs.gcps:
-        pts = read_survey_csv(project.resolve(settings.inputs.gcps))
-        located = {pid: shapely.Point(e, n) for pid, (e, n, _h) in zip(pts.id.tolist(), pts.xyz().tolist(), strict=True)}
-    per_chunk: list[dict[str, Any]] = []
-    candidates: dict[str, list[tuple[int, list[str]]]] = {}
-    warnings: list[str] = []
-    for res in chunk_results(project):
-        if res.status != "done":
-            continue
-        folder = res.root / "reconstruction"
-        try:
-            s = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-            rows = _read_checkpoint_rows(folder / "checkpoints.csv")
-        except (OSError, ValueError, KeyError) as exc:
-            raise ProjectError(f"{folder}: unreadable ({exc.__class__.__name__})", hint=f"rerun 'railsight chunks {project.root} --force'") from None
-        per_chunk.append({"chunk": res.name, **{k: s.get(k) for k in (
-            "registered", "total", "models", "points", "reprojection_px", "gcp_rmse_m", "gcps_used", "checkpoint_rmse_m",
-            "checkpoints", "gnss_rmse_m", "georeferenced_by", "seconds")}})
-        for row in rows:
-            candidates.setdefault(row[0], []).append((res.index, row))
-    merged: list[list[str]] = []
-    for pid in sorted(candidates, key=lambda p: (len(p), p)):
-        options = candidates[pid]
-        point = located.get(pid)
-        owner = [o for o in options if point is not None and cores[o[0]] is not None and cores[o[0]].covers(point)]
-        inside = [o for o in options if o[1][4] == "yes"]
-        index, row = (owner or inside or options)[0]
-        merged.append([*row, f"c{index:04d}"])
-
-    def rms(rows: list[list[str]]) -> float:
-        return _rms(np.asarray([[float(r[1]), float(r[2]), float(r[3])] for r in rows])) if rows else math.nan
-
-    def pooled(key: str, count: str) -> float:
-        # RMS over every point of every chunk: the chunks' RMS weighted by their counts.
-        num = sum((c[key] or 0.0) ** 2 * (c[count] or 0) for c in per_chunk if c.get(key) is not None)
-        den = sum(c[count] or 0 for c in per_chunk if c.get(key) is not None)
-        return math.sqrt(num / den) if den else math.nan
-
-    inside_rows = [r for r in merged if r[4] == "yes"]
-    outside_rows = [r for r in merged if r[4] != "yes"]
-    registered = sum(c["registered"] or 0 for c in per_chunk)
-    total = sum(c["total"] or 0 for c in per_chunk)
-    reg_w = [(c["reprojection_px"], c["registered"]) for c in per_chunk if c.get("reprojection_px") is not None]
-    summary = {
-        "registered": registered,
-        "total": total,
-        "registered_fraction": round(registered / total, 4) if total else None,
-        "chunks": len(per_chunk),
-        "models": [m for c in per_chunk for m in (c["models"] or [])],
-        "points": sum(c["points"] or 0 for c in per_chunk),
-        "reprojection_px": _num(float(np.average([r for r, _ in reg_w], weights=[w for _, w in reg_w]))) if reg_w else None,
-        "gcp_rmse_m": _num(pooled("gcp_rmse_m", "gcps_used")),
-        "gcps_used": sum(c["gcps_used"] or 0 for c in per_chunk),
-        "checkpoint_rmse_m": _num(rms(inside_rows)),
-        "checkpoints": len(inside_rows),
-        "checkpoint_rmse_beyond_track_m": _num(rms(outside_rows)),
-        "checkpoints_beyond_track": len(outside_rows),
-        "gnss_rmse_m": _num(pooled("gnss_rmse_m", "registered")),
-        "georeferenced_by": "per chunk",
-        "seconds": round(sum(c["seconds"] or 0.0 for c in per_chunk), 3),
-        "per_chunk": per_chunk,
-    }
-    out_dir = project.stage_dir("reconstruction")
-    with atomic_dir(out_dir) as tmp:
-        (tmp / "checkpoints.csv").write_text(csv_text((*CHECKPOINT_COLUMNS, "chunk"), merged), encoding="utf-8")
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    return StageResult(outputs=[out_dir], warnings=warnings, summary={k: v for k, v in summary.items() if k != "per_chunk"})
-
-
 def _inputs(project: Project, settings: Settings) -> list[Path]:
     paths = []
     for p in (settings.inputs.gcps, settings.inputs.gcp_list):
         if p:
             paths.append(project.resolve(p))
     return paths
-
-
-def _applies(project: Project, settings: Settings) -> str | None:
-    """A model is only georeferenced through GNSS positions of the key frames (GCPs then refine it)."""
-    from railsight.stages.chunks import chunk_plan
-    from railsight.stages.ingest import STAGE as INGEST
-
-    if chunk_plan(project, settings) is not None:
-        return None  # the chunks' models are gathered
-
-    no_gnss = INGEST.applies(project, settings)
-    if no_gnss:
-        return f"{no_gnss}; a reconstruction could not be georeferenced"
-    return None
 
 
 STAGE = Stage(
@@ -1318,5 +1198,8 @@ STAGE = Stage(
     after=("keyframes", "chunks"),
     inputs=_inputs,
     run=run,
-    applies=_applies,
+    # A model is only georeferenced through GNSS positions of the key frames (GCPs then refine it).
+    needs=("ingest",),
+    needs_reason="{reason}; a reconstruction could not be georeferenced",
+    merge=merge_hook("railsight.stages.merge.reconstruct"),
 )

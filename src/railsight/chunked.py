@@ -7,9 +7,16 @@ mapped on its own: keyframes, reconstruct, ortho and detect run in a small
 railsight project per chunk, ``chunks/c0000/`` ..., as tasks on the chosen
 scheduler (:mod:`railsight.scheduling`: serial, a local Dask cluster, or a
 remote one).  The project's own ``reconstruct``, ``ortho`` and ``detect``
-stages then merge the chunks (check points, a mosaic COG, rails joined
-across the seams); its ``keyframes`` stage does not apply.  A corridor that
-fits in one chunk is mapped whole, and this stage does not apply.
+stages then merge the chunks through their ``merge`` hooks
+(:mod:`railsight.stages.merge`: check points, a mosaic COG, rails joined
+across the seams), which the pipeline calls with the files written here
+(:func:`railsight.io.chunk_products.read_chunked_run`); its ``keyframes``
+stage does not apply.  Whether a project is mapped in chunks is
+:func:`railsight.pipeline.chunk_plan`.  A corridor that fits in one chunk is
+mapped whole, and this stage does not apply.
+
+This is a layer above the stages, not one of them: it runs the pipeline in
+every chunk, so it imports :mod:`railsight.pipeline` and no stage module.
 
 Writes into ``chunks/``:
 
@@ -50,33 +57,35 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from railsight.config import Settings, settings_to_yaml
-from railsight.core.chunking import CampaignPath, ChunkSpan, campaign_path, core_polygons, plan_chunks
-from railsight.errors import InputError, ProcessingError, RailsightError
+from railsight.core.chunking import ChunkPlan, core_polygons
+from railsight.errors import ProcessingError, RailsightError
 from railsight.io.atomic import write_bytes_atomic, write_json_atomic
+from railsight.io.chunk_products import CHUNK_JSON, CORES, PLAN, SUMMARY, ChunkStatus
 from railsight.io.gpkg import line_layer, write_gpkg
-from railsight.pipeline import Progress, Stage, StageResult, adopt_outputs, run_pipeline, stage_by_name
-from railsight.project import Project, open_project, sweep_temporaries
+from railsight.pipeline import (
+    CHUNK_STAGES,
+    FRAMES,
+    Progress,
+    Stage,
+    StageResult,
+    adopt_outputs,
+    chunk_plan,
+    run_pipeline,
+    stage_by_name,
+)
+from railsight.project import Project, camera_path, open_project, sweep_temporaries
 from railsight.scheduling import TaskFailure, current_scheduler, map_tasks
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHUNK_STAGES", "ChunkOutcome", "ChunkTask", "STAGE", "chunk_plan", "chunk_results", "read_cores", "run_chunk"]
+__all__ = ["ChunkOutcome", "ChunkTask", "STAGE", "chunk_settings", "run_chunk"]
 
-FRAMES = "ingest/frames.csv"
 INGEST_JSON = "ingest/ingest.json"
-PLAN = "chunks/plan.json"
-CORES = "chunks/cores.gpkg"
-SUMMARY = "chunks/summary.json"
-#: What marks a chunk project (the chunk's place in its campaign).
-CHUNK_JSON = "chunk.json"
-#: The stages run in every chunk, in order.
-CHUNK_STAGES = ("keyframes", "reconstruct", "ortho", "detect")
 #: Products of a chunk that the merge reads (chunk-relative).
 CHUNK_PRODUCTS = {
     "reconstruct": ("reconstruction/summary.json", "reconstruction/checkpoints.csv"),
@@ -84,122 +93,6 @@ CHUNK_PRODUCTS = {
     "detect": ("detect/rails.gpkg",),
 }
 _CHUNK_DIR = re.compile(r"^c\d{4,}$")
-
-
-# --------------------------------------------------------------------------- the plan
-
-
-@dataclass(frozen=True)
-class _Frames:
-    frame: NDArray[np.int64]
-    video: NDArray[np.int64]
-    e: NDArray[np.float64]
-    n: NDArray[np.float64]
-    gnss_ok: NDArray[np.bool_]
-    video_time_s: NDArray[np.float64]
-
-
-def _read_frames(path: Path) -> _Frames:
-    import csv
-
-    if not path.is_file():
-        raise InputError(f"{path}: no such file", hint="run 'railsight ingest' first")
-    cols: dict[str, list[str]] = {k: [] for k in ("frame", "video", "e", "n", "gnss_ok", "video_time_s")}
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in ("frame", "e", "n") if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}", hint="rerun 'railsight ingest'")
-        for row in reader:
-            for k in cols:
-                cols[k].append(row.get(k) or "")
-
-    def num(values: list[str]) -> NDArray[np.float64]:
-        return np.array([float(v) if v else np.nan for v in values], dtype=np.float64)
-
-    try:
-        return _Frames(
-            np.array([int(v) for v in cols["frame"]], dtype=np.int64),
-            np.array([int(v) if v else 0 for v in cols["video"]], dtype=np.int64),
-            num(cols["e"]), num(cols["n"]),
-            np.array([v.strip().lower() != "false" for v in cols["gnss_ok"]], dtype=bool),
-            num(cols["video_time_s"]),
-        )
-    except ValueError as exc:
-        raise InputError(f"{path}: not a frames table ({exc})", hint="rerun 'railsight ingest'") from None
-
-
-@dataclass(frozen=True)
-class ChunkPlan:
-    """The chunks of a project and the path their chainage runs along."""
-
-    chunks: list[ChunkSpan]
-    path: CampaignPath
-    rows: list[tuple[int, int]]  # per chunk, its first and last row in frames.csv
-    video_time_s: list[tuple[float, float]]
-
-    @property
-    def mapped(self) -> list[ChunkSpan]:
-        """The chunks that have positions (to be mapped)."""
-        return [c for c in self.chunks if c.kind == "track"]
-
-
-_PLAN_CACHE: dict[tuple[str, int, int, float, float], ChunkPlan | None] = {}
-
-
-def chunk_plan(project: Project, settings: Settings) -> ChunkPlan | None:
-    """The project's chunks, or None when it is mapped whole (or ingest has not run).
-
-    A project is chunked when its camera path needs more than one chunk of
-    ``chunks.length_m``.
-    """
-    path = project.root / FRAMES
-    if not path.is_file() or (project.root / CHUNK_JSON).is_file():
-        return None  # no positions yet, or a chunk itself (never cut again)
-    st = path.stat()
-    cfg = settings.chunks
-    key = (str(path), st.st_mtime_ns, st.st_size, cfg.length_m, cfg.overlap_m)
-    if key in _PLAN_CACHE:
-        return _PLAN_CACHE[key]
-    frames = _read_frames(path)
-    plan: ChunkPlan | None = None
-    try:
-        cpath, chainage = campaign_path(frames.e, frames.n)
-    except ValueError:
-        cpath = None
-    if cpath is not None:
-        spans = plan_chunks(frames.frame, frames.video, chainage, frames.gnss_ok, cfg.length_m, cfg.overlap_m)
-        if sum(c.kind == "track" for c in spans) > 1:
-            row_of = {int(f): i for i, f in enumerate(frames.frame)}
-            rows = [(row_of[c.first_frame], row_of[c.last_frame]) for c in spans]
-            times = [(float(frames.video_time_s[a]), float(frames.video_time_s[b])) for a, b in rows]
-            plan = ChunkPlan(spans, cpath, rows, times)
-    _PLAN_CACHE.clear()
-    _PLAN_CACHE[key] = plan
-    return plan
-
-
-def read_cores(project: Project, crs: str) -> tuple[list[Any], NDArray[np.float64]]:
-    """The chunk cores (shapely polygons, in chunk order, None for unmapped chunks) and the camera path.
-
-    Raises
-    ------
-    ProjectError
-        The chunks stage has not written ``cores.gpkg``.
-    """
-    from railsight.errors import ProjectError
-    from railsight.io.layers import read_layer
-
-    path = project.root / CORES
-    if not path.is_file():
-        raise ProjectError(f"{path}: missing", hint=f"run 'railsight chunks {project.root}'")
-    layer = read_layer(path, "cores", crs)
-    plan = json.loads((project.root / PLAN).read_text(encoding="utf-8"))
-    cores: list[Any] = [None] * len(plan["chunks"])
-    for geom, idx in zip(layer.geometries, layer.attributes["chunk"], strict=True):
-        cores[int(idx)] = geom
-    line = read_layer(path, "path", crs).geometries[0]
-    return cores, np.asarray(line.coords, dtype=np.float64)[:, :2]
 
 
 # --------------------------------------------------------------------------- one chunk (runs on a worker)
@@ -215,9 +108,6 @@ class ChunkTask:
     files: dict[str, bytes]
     ingest_summary: dict[str, Any]
     threads: int
-
-
-ChunkStatus = Literal["done", "failed", "not_mapped"]
 
 
 @dataclass
@@ -312,8 +202,6 @@ def _relative(project: Project, value: str | None, chunk_root: Path) -> str | No
 
 def chunk_settings(project: Project, settings: Settings, chunk_root: Path) -> Settings:
     """The settings of a chunk project: the project's, with paths seen from the chunk and pinned threads."""
-    from railsight.stages.keyframes import camera_path
-
     data = settings.model_dump(mode="json")
     inputs = data["inputs"]
     for key in ("video", "gnss"):
@@ -506,29 +394,6 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     products = [project.stage_dir("chunks") / o.name / rel for o in outcomes if o.status == "done" for rel in o.products]
     outputs = [project.root / PLAN, project.root / CORES, project.root / SUMMARY, *products]
     return StageResult(outputs=outputs, warnings=warnings, summary=summary)
-
-
-@dataclass(frozen=True)
-class ChunkResult:
-    """A mapped chunk as the merging stages see it."""
-
-    index: int
-    name: str
-    root: Path
-    status: ChunkStatus
-    message: str
-
-
-def chunk_results(project: Project) -> list[ChunkResult]:
-    """The chunks of ``chunks/summary.json`` in order (empty when the stage has not run)."""
-    path = project.root / SUMMARY
-    if not path.is_file():
-        return []
-    data = json.loads(path.read_text(encoding="utf-8"))
-    return [
-        ChunkResult(int(c["index"]), str(c["name"]), project.stage_dir("chunks") / str(c["name"]), c["status"], str(c.get("message", "")))
-        for c in data["chunks"]
-    ]
 
 
 def _inputs(project: Project, settings: Settings) -> list[Path]:

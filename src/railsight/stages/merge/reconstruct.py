@@ -1,0 +1,125 @@
+"""The reconstruct stage's merge: ``reconstruction/`` of a project mapped in chunks, from the chunks' figures and check points."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from railsight.config import Settings
+from railsight.core.metrics import rms_3d
+from railsight.errors import ProjectError
+from railsight.io.atomic import atomic_dir
+from railsight.io.checkpoints import CHECKPOINT_COLUMNS, read_checkpoint_rows, summary_number
+from railsight.io.chunk_products import ChunkedRun
+from railsight.io.table import csv_text
+from railsight.pipeline import Progress, StageResult
+from railsight.project import Project
+
+__all__ = ["merge"]
+
+
+def merge(project: Project, settings: Settings, progress: Progress, run: ChunkedRun) -> StageResult:
+    """``reconstruction/`` of a project mapped in chunks: the chunks' figures and check points together.
+
+    Each chunk keeps its own model (``chunks/cNNNN/reconstruction/``), tied
+    to the project CRS by its own GNSS positions and GCPs.  A check point
+    seen in two chunks (in their overlap) is taken from the chunk whose core
+    holds it, so each is counted once.  Writes ``summary.json`` (sums and
+    RMS over the chunks, and per chunk its own figures) and
+    ``checkpoints.csv`` (with a ``chunk`` column).
+
+    Parameters
+    ----------
+    project, settings
+        The project mapped in chunks and its settings (``inputs.gcps``: where the check points lie).
+    progress
+        Unused: the merge is quick.
+    run
+        The chunks, their cores (:func:`railsight.io.chunk_products.read_chunked_run`).
+
+    Returns
+    -------
+    StageResult
+        ``reconstruction/`` and the summary without its per-chunk part.
+
+    Raises
+    ------
+    ProjectError
+        A mapped chunk's ``summary.json`` or ``checkpoints.csv`` is unreadable.
+    """
+    import shapely
+
+    from railsight.io.survey import read_survey_csv
+
+    cores = run.cores
+    located: dict[str, Any] = {}
+    if settings.inputs.gcps:
+        pts = read_survey_csv(project.resolve(settings.inputs.gcps))
+        located = {pid: shapely.Point(e, n) for pid, (e, n, _h) in zip(pts.id.tolist(), pts.xyz().tolist(), strict=True)}
+    per_chunk: list[dict[str, Any]] = []
+    candidates: dict[str, list[tuple[int, list[str]]]] = {}
+    warnings: list[str] = []
+    for res in run.chunks:
+        if res.status != "done":
+            continue
+        folder = res.root / "reconstruction"
+        try:
+            s = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+            rows = read_checkpoint_rows(folder / "checkpoints.csv")
+        except (OSError, ValueError, KeyError) as exc:
+            raise ProjectError(f"{folder}: unreadable ({exc.__class__.__name__})", hint=f"rerun 'railsight chunks {project.root} --force'") from None
+        per_chunk.append({"chunk": res.name, **{k: s.get(k) for k in (
+            "registered", "total", "models", "points", "reprojection_px", "gcp_rmse_m", "gcps_used", "checkpoint_rmse_m",
+            "checkpoints", "gnss_rmse_m", "georeferenced_by", "seconds")}})
+        for row in rows:
+            candidates.setdefault(row[0], []).append((res.index, row))
+    merged: list[list[str]] = []
+    for pid in sorted(candidates, key=lambda p: (len(p), p)):
+        options = candidates[pid]
+        point = located.get(pid)
+        owner = [o for o in options if point is not None and cores[o[0]] is not None and cores[o[0]].covers(point)]
+        inside = [o for o in options if o[1][4] == "yes"]
+        index, row = (owner or inside or options)[0]
+        merged.append([*row, f"c{index:04d}"])
+
+    def rms(rows: list[list[str]]) -> float:
+        return rms_3d(np.asarray([[float(r[1]), float(r[2]), float(r[3])] for r in rows])) if rows else math.nan
+
+    def pooled(key: str, count: str) -> float:
+        # RMS over every point of every chunk: the chunks' RMS weighted by their counts.
+        num = sum((c[key] or 0.0) ** 2 * (c[count] or 0) for c in per_chunk if c.get(key) is not None)
+        den = sum(c[count] or 0 for c in per_chunk if c.get(key) is not None)
+        return math.sqrt(num / den) if den else math.nan
+
+    inside_rows = [r for r in merged if r[4] == "yes"]
+    outside_rows = [r for r in merged if r[4] != "yes"]
+    registered = sum(c["registered"] or 0 for c in per_chunk)
+    total = sum(c["total"] or 0 for c in per_chunk)
+    reg_w = [(c["reprojection_px"], c["registered"]) for c in per_chunk if c.get("reprojection_px") is not None]
+    summary = {
+        "registered": registered,
+        "total": total,
+        "registered_fraction": round(registered / total, 4) if total else None,
+        "chunks": len(per_chunk),
+        "models": [m for c in per_chunk for m in (c["models"] or [])],
+        "points": sum(c["points"] or 0 for c in per_chunk),
+        "reprojection_px": summary_number(float(np.average([r for r, _ in reg_w], weights=[w for _, w in reg_w]))) if reg_w else None,
+        "gcp_rmse_m": summary_number(pooled("gcp_rmse_m", "gcps_used")),
+        "gcps_used": sum(c["gcps_used"] or 0 for c in per_chunk),
+        "checkpoint_rmse_m": summary_number(rms(inside_rows)),
+        "checkpoints": len(inside_rows),
+        "checkpoint_rmse_beyond_track_m": summary_number(rms(outside_rows)),
+        "checkpoints_beyond_track": len(outside_rows),
+        "gnss_rmse_m": summary_number(pooled("gnss_rmse_m", "registered")),
+        "georeferenced_by": "per chunk",
+        "seconds": round(sum(c["seconds"] or 0.0 for c in per_chunk), 3),
+        "per_chunk": per_chunk,
+    }
+    out_dir = project.stage_dir("reconstruction")
+    with atomic_dir(out_dir) as tmp:
+        (tmp / "checkpoints.csv").write_text(csv_text((*CHECKPOINT_COLUMNS, "chunk"), merged), encoding="utf-8")
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return StageResult(outputs=[out_dir], warnings=warnings, summary={k: v for k, v in summary.items() if k != "per_chunk"})

@@ -19,13 +19,9 @@ OUT_DIR``, any georeferenced orthophoto, a drone's included) and writes into
 ``detect.json``
     Settings used, counts, gauge statistics, timings and warnings.
 
-Corridor-scale runs detect chunk by chunk;
-:func:`railsight.stages.merge.detect.merge_chunk_detections` then joins
-the chunks' ``rails.gpkg`` into one with the same layers
-(:mod:`railsight.core.seams`: clipped to each chunk's core, tracks matched
-and rails spliced across the seams, chainage and defects along the merged
-centre lines) and records in ``detect.json`` how far the independently
-georeferenced chunks' rails lie apart at each seam.
+Corridor-scale runs detect chunk by chunk; the stage's merge hook
+(:mod:`railsight.stages.merge.detect`) then joins the chunks' ``rails.gpkg``
+into one with the same layers, rails spliced across the seams.
 
 How: the ortho is processed in blocks (``block_px`` square, plus a halo of
 one Hough window), so memory is bounded whatever its size.  The pixel

@@ -59,12 +59,8 @@ field edge) are smoothed over about ``ortho.ground_cell_m``.
 A GSD finer than half the median best footprint (the images hold no more
 detail) gives a warning naming the finest sensible one.
 
-Chunked runs: :func:`railsight.stages.merge.ortho.mosaic_chunks` mosaics the chunks' ``ortho.tif`` and
-``dsm.tif`` (one pixel grid, so integer offsets and no resampling) into the same
-four outputs, tile by tile; each pixel comes from the chunk whose core holds it,
-else from the nearest neighbour with data (:mod:`railsight.core.mosaic`), and
-``ortho.json`` adds the sources, per-chunk pixel counts and a seam check per
-pair of neighbours (shift and DSM difference).
+Chunked runs: the stage's merge hook (:mod:`railsight.stages.merge.ortho`)
+mosaics the chunks' ``ortho.tif`` and ``dsm.tif`` into the same four outputs.
 """
 
 from __future__ import annotations

@@ -83,7 +83,7 @@ from railsight.scheduling import TaskFailure, current_scheduler, map_tasks
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ChunkOutcome", "ChunkTask", "STAGE", "chunk_settings", "run_chunk"]
+__all__ = ["STAGE", "ChunkOutcome", "ChunkTask", "chunk_settings", "run_chunk"]
 
 INGEST_JSON = "ingest/ingest.json"
 #: Products of a chunk that the merge reads (chunk-relative).

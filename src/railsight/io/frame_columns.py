@@ -53,8 +53,8 @@ def read_frame_columns(path: Path) -> FrameColumns:
         if missing:
             raise InputError(f"{path}: missing column(s) {', '.join(missing)}", hint="rerun 'railsight ingest'")
         for row in reader:
-            for k in cols:
-                cols[k].append(row.get(k) or "")
+            for k, values in cols.items():
+                values.append(row.get(k) or "")
 
     def num(values: list[str]) -> NDArray[np.float64]:
         return np.array([float(v) if v else np.nan for v in values], dtype=np.float64)

@@ -76,7 +76,7 @@ def quicklook(reader: OrthoReader, vec: sm.TrackVectors, max_side: int = 1600) -
         # Overview pixel centres: full-resolution edges / scale, minus half a pixel; cv2's 4 fractional bits.
         return (np.stack([cols / scale - 0.5, rows / scale - 0.5], axis=1) * 16).round().astype(np.int32)
 
-    thick = max(1, int(round(min(img.shape[:2]) / 400)))
+    thick = max(1, round(min(img.shape[:2]) / 400))
     for rail in vec.rails:
         colour = (40, 40, 235) if rail.side == "left" else (235, 90, 40)
         cv2.polylines(img, [px(rail.coords)], False, colour, thick, cv2.LINE_AA, shift=4)

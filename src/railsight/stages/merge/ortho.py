@@ -10,6 +10,7 @@ pair of neighbours (shift and DSM difference).
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Sequence
@@ -320,7 +321,7 @@ def mosaic_chunks(
         ts = time.time()
         seams = []
         tol_mm = cfg.seam_tolerance_m * 1000.0
-        for a, b in zip(chunks, chunks[1:], strict=False):
+        for a, b in itertools.pairwise(chunks):
             if b.index != a.index + 1:
                 continue  # a chunk between them is missing: they are no neighbours
             s = _seam(a, b, overlaps.get((a.index, b.index), _Overlap()), grid, reader)

@@ -46,6 +46,7 @@ __all__ = [
     "order_by_id",
     "point_stats",
     "rms",
+    "rms_3d",
     "sample_polyline",
     "truth_gauge_at",
 ]
@@ -473,3 +474,9 @@ def sample_polyline(points: ArrayLike, step_m: float, offset_m: float = 0.0) -> 
         raise ParameterError("a rail polyline has zero length")
     q = np.arange(offset_m, s[-1] + 1e-9, step_m)
     return np.column_stack([np.interp(q, s, pts[:, k]) for k in range(3)])
+
+
+def rms_3d(residuals: ArrayLike) -> float:
+    """Root mean square length of 3-D residual vectors (``(n, 3)``), NaN when there are none."""
+    v = np.asarray(residuals, dtype=np.float64).reshape(-1, 3)
+    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan

@@ -92,21 +92,21 @@ from railsight.core.georef import (
     triangulate_point,
     within_track_span,
 )
+from railsight.core.metrics import rms_3d
 from railsight.core.timesync import GCP_PENDING
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, read_keyframes_csv, write_ply
 from railsight.io.products.reconstruction import (
-    CHECKPOINT_COLUMNS,
     CheckpointRow,
     Georef,
     ReconstructionSummary,
+    summary_number,
     write_checkpoints,
     write_georef,
     write_summary,
 )
-from railsight.io.table import csv_text
-from railsight.pipeline import Progress, Stage, StageResult
+from railsight.pipeline import Progress, Stage, StageResult, merge_hook
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
@@ -252,8 +252,8 @@ def _read_timing(project: Project, kfs: _KeyFrames) -> _Timing | None:
             return None
         order = np.argsort(t[m], kind="stable")
         trajectories.append(Trajectory(t[m][order], xyz[m][order]))
-    right = right_vectors(np.nan_to_num(heading[kf_index]))
-    forward = forward_vectors(np.nan_to_num(heading[kf_index]))
+    right = right_vectors(np.nan_tosummary_number(heading[kf_index]))
+    forward = forward_vectors(np.nan_tosummary_number(heading[kf_index]))
     arm = meta.get("lever_arm_m") or {}
     return _Timing(
         video=vid[kf_index], times=t[kf_index], trajectories=trajectories, right=right, forward=forward,
@@ -729,7 +729,7 @@ def _adjust_model(
     report: dict[str, Any] = {
         **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
         "tie_points": len(pids), "cameras": len(image_ids), "gnss_shift_m": [round(float(v), 4) for v in priors.shift],
-        "gnss_sigma_m": _num(priors.sigma_m), "seconds": round(time.time() - t0, 3),
+        "gnss_sigma_m": summary_number(priors.sigma_m), "seconds": round(time.time() - t0, 3),
     }
     if priors.design is not None:
         report["corrections_delta"] = [float(v) for v in res.params]
@@ -741,7 +741,7 @@ def _corrections_account(corr: GnssCorrections, timing: _Timing) -> dict[str, An
     clocks = [
         {
             "clock_offset_s": timing.prior_s[v] + float(corr.params[v]),
-            "clock_sigma_s": _num(float(corr.sigma[v])),
+            "clock_sigma_s": summary_number(float(corr.sigma[v])),
             "clock_source": "gcp_adjustment",
             "clock_correction_s": round(float(corr.params[v]), 5),
             "clock_prior_s": timing.prior_s[v],
@@ -751,8 +751,8 @@ def _corrections_account(corr: GnssCorrections, timing: _Timing) -> dict[str, An
         for v in range(corr.n_videos)
     ]
     out: dict[str, Any] = {
-        "clocks": clocks, "gnss_sigma_m": _num(corr.gnss_sigma_m), "gnss_rms_m": _num(corr.rms_m),
-        "gnss_rms_uncorrected_m": _num(corr.prior_rms_m), "lever_arm_source": timing.lever_source,
+        "clocks": clocks, "gnss_sigma_m": summary_number(corr.gnss_sigma_m), "gnss_rms_m": summary_number(corr.rms_m),
+        "gnss_rms_uncorrected_m": summary_number(corr.prior_rms_m), "lever_arm_source": timing.lever_source,
         "lever_arm_applied_m": timing.lever_arm_m,
     }
     if timing.estimate_lever:
@@ -760,8 +760,8 @@ def _corrections_account(corr: GnssCorrections, timing: _Timing) -> dict[str, An
         out["lever_arm_estimate_m"] = {
             "right": round(float(corr.params[k]), 4), "up": round(float(corr.params[k + 1]), 4),
             "forward": round(float(corr.params[k + 2]), 4),
-            "right_sigma": _num(float(corr.sigma[k])), "up_sigma": _num(float(corr.sigma[k + 1])),
-            "forward_sigma": _num(float(corr.sigma[k + 2])),
+            "right_sigma": summary_number(float(corr.sigma[k])), "up_sigma": summary_number(float(corr.sigma[k + 1])),
+            "forward_sigma": summary_number(float(corr.sigma[k + 2])),
             "note": "added to the arm applied by ingest; the forward part separates from the clock only where the speed varies",
         }
     return out
@@ -856,15 +856,6 @@ def _georeferenced_by(gcp_report: dict[str, Any]) -> str:
     adjusted = any("skipped" not in r for r in (gcp_report.get("bundle_adjustment") or {}).values())
     base = "gcp" if gcp_report.get("similarity") else "gnss"
     return base + "+gcp_ba" if adjusted else base
-
-
-def _rms(v: NDArray[np.float64]) -> float:
-    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
-    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan
-
-
-def _num(x: float) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(float(x), 5)
 
 
 @dataclass
@@ -984,7 +975,7 @@ def _align_models_to_gnss(models: list[Any], kfs: _KeyFrames, cfg: ReconstructSe
     gnss_fits = []
     for rec in models:
         t, rms = _align_to_gnss(rec, kfs, cfg)
-        gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": _num(rms), "registered": rec.num_reg_images()})
+        gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": summary_number(rms), "registered": rec.num_reg_images()})
         if not (rms <= max(10 * cfg.prior_sigma_m, 0.5)):
             warnings.append(
                 f"a model of {rec.num_reg_images()} key frames departs from its GNSS positions by {rms:.2f} m RMS: "
@@ -1062,9 +1053,9 @@ def _tie_models_to_gcps(
             inlier_ids = [g for g, ok in zip(used, loo.inliers) if ok]
             report["similarity"] = {
                 **tie.transform.to_dict(), "inliers": inlier_ids, "outliers": outliers,
-                "leave_one_out_m": {g: _num(r) for g, r in zip(used, loo.loo_residuals)},
+                "leave_one_out_m": {g: summary_number(r) for g, r in zip(used, loo.loo_residuals)},
             }
-        report["rejected"] = [{"id": used[i], "leave_one_out_m": round(r_m, 4), "others_agree_m": _num(loo.scale)} for i, r_m in loo.rejected]
+        report["rejected"] = [{"id": used[i], "leave_one_out_m": round(r_m, 4), "others_agree_m": summary_number(loo.scale)} for i, r_m in loo.rejected]
     elif has_survey:
         warnings.append(f"only {len(used)} GCP(s) seen in two or more registered key frames: no GCP similarity, the GNSS georeferencing stays")
     return inlier_ids
@@ -1141,8 +1132,8 @@ def _control_residuals(models: list[Any], kfs: _KeyFrames, seen: _Observed, inli
             inside = kfs.drove_past(seen.local[gid])
             if inside:
                 res.append(d)
-            control.report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": _num(rms_px), "inside": inside}
-    control.gcp_rmse = _rms(np.asarray(res)) if res else math.nan
+            control.report["residuals"][gid] = {"dE": d[0], "dN": d[1], "dh": d[2], "views": n, "rms_px": summary_number(rms_px), "inside": inside}
+    control.gcp_rmse = rms_3d(np.asarray(res)) if res else math.nan
     for gid in sorted(g for g in seen.local if seen.kind.get(g) == "check"):
         xyz, rms_px, n = _triangulate(models, seen.obs.get(gid, []), cfg.gcp_max_reproj_px)
         if xyz is not None:
@@ -1233,8 +1224,8 @@ def _summary(
     # Those ahead of the last key frame (seen only from afar) are listed apart.
     inside_rows = [(r.dE, r.dN, r.dh) for r in control.check_rows if r.inside]
     outside_rows = [(r.dE, r.dN, r.dh) for r in control.check_rows if not r.inside]
-    check_rmse = _rms(np.asarray(inside_rows)) if inside_rows else math.nan
-    check_rmse_outside = _rms(np.asarray(outside_rows)) if outside_rows else math.nan
+    check_rmse = rms_3d(np.asarray(inside_rows)) if inside_rows else math.nan
+    check_rmse_outside = rms_3d(np.asarray(outside_rows)) if outside_rows else math.nan
     corr, report, account = control.corrections, control.report, georef.to_dict()
     return ReconstructionSummary({
         "registered": len(registered),
@@ -1242,16 +1233,16 @@ def _summary(
         "registered_fraction": round(len(registered) / len(kfs.names), 4),
         "models": [r.num_reg_images() for r in models],
         "points": int(sum(r.num_points3D() for r in models)),
-        "reprojection_px": _num(reprojection_px),
-        "gcp_rmse_m": _num(control.gcp_rmse),
+        "reprojection_px": summary_number(reprojection_px),
+        "gcp_rmse_m": summary_number(control.gcp_rmse),
         "gcps_used": len(report["residuals"]),
-        "checkpoint_rmse_m": _num(check_rmse),
+        "checkpoint_rmse_m": summary_number(check_rmse),
         "checkpoints": len(inside_rows),
-        "checkpoint_rmse_beyond_track_m": _num(check_rmse_outside),
+        "checkpoint_rmse_beyond_track_m": summary_number(check_rmse_outside),
         "checkpoints_beyond_track": len(outside_rows),
         # Against the GNSS positions as corrected (clock, lever arm) when they were fitted to the GCPs.
-        "gnss_rmse_m": _num(corr.rms_m if corr is not None else _rms(gnss_res)),
-        "gnss_rmse_uncorrected_m": _num(_rms(gnss_res)),
+        "gnss_rmse_m": summary_number(corr.rms_m if corr is not None else rms_3d(gnss_res)),
+        "gnss_rmse_uncorrected_m": summary_number(rms_3d(gnss_res)),
         "georeferenced_by": georef.georeferenced_by,
         **{k: account[k] for k in _CLOCK_KEYS if k in account},
         "gcps_rejected": report["rejected"],
@@ -1265,15 +1256,11 @@ def _summary(
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Reconstruct and georeference the key frames; see the module docstring.
 
-    In a project mapped in chunks, gather the chunks' models instead
-    (:func:`merge_chunk_reconstructions`).
+    In a project mapped in chunks the pipeline gathers the chunks' models
+    instead (:mod:`railsight.stages.merge.reconstruct`).
     """
     import pycolmap
 
-    from railsight.stages.chunks import chunk_plan
-
-    if chunk_plan(project, settings) is not None:
-        return merge_chunk_reconstructions(project, settings)
     started = time.time()
     cfg = settings.reconstruct
     params = _core_params(cfg)
@@ -1308,120 +1295,12 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     return StageResult(outputs=[out_dir], warnings=warnings, summary=summary.figures)
 
 
-def _read_checkpoint_rows(path: Path) -> list[list[str]]:
-    import csv
-
-    with path.open(newline="", encoding="utf-8") as fh:
-        return [[row[c] or "" for c in CHECKPOINT_COLUMNS] for row in csv.DictReader(fh)]
-
-
-def merge_chunk_reconstructions(project: Project, settings: Settings) -> StageResult:
-    """``reconstruction/`` of a project mapped in chunks: the chunks' figures and check points together.
-
-    Each chunk keeps its own model (``chunks/cNNNN/reconstruction/``), tied
-    to the project CRS by its own GNSS positions and GCPs.  A check point
-    seen in two chunks (in their overlap) is taken from the chunk whose core
-    holds it, so each is counted once.  Writes ``summary.json`` (sums and
-    RMS over the chunks, and per chunk its own figures) and
-    ``checkpoints.csv`` (with a ``chunk`` column).
-    """
-    import shapely
-
-    from railsight.io.survey import read_survey_csv
-    from railsight.stages.chunks import chunk_results, read_cores
-
-    crs = settings.project.crs
-    cores, _ = read_cores(project, crs)
-    located: dict[str, Any] = {}
-    if settings.inputs.gcps:
-        pts = read_survey_csv(project.resolve(settings.inputs.gcps))
-        located = {pid: shapely.Point(e, n) for pid, (e, n, _h) in zip(pts.id.tolist(), pts.xyz().tolist(), strict=True)}
-    per_chunk: list[dict[str, Any]] = []
-    candidates: dict[str, list[tuple[int, list[str]]]] = {}
-    warnings: list[str] = []
-    for res in chunk_results(project):
-        if res.status != "done":
-            continue
-        folder = res.root / "reconstruction"
-        try:
-            s = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-            rows = _read_checkpoint_rows(folder / "checkpoints.csv")
-        except (OSError, ValueError, KeyError) as exc:
-            raise ProjectError(f"{folder}: unreadable ({exc.__class__.__name__})", hint=f"rerun 'railsight chunks {project.root} --force'") from None
-        per_chunk.append({"chunk": res.name, **{k: s.get(k) for k in (
-            "registered", "total", "models", "points", "reprojection_px", "gcp_rmse_m", "gcps_used", "checkpoint_rmse_m",
-            "checkpoints", "gnss_rmse_m", "georeferenced_by", "seconds")}})
-        for row in rows:
-            candidates.setdefault(row[0], []).append((res.index, row))
-    merged: list[list[str]] = []
-    for pid in sorted(candidates, key=lambda p: (len(p), p)):
-        options = candidates[pid]
-        point = located.get(pid)
-        owner = [o for o in options if point is not None and cores[o[0]] is not None and cores[o[0]].covers(point)]
-        inside = [o for o in options if o[1][4] == "yes"]
-        index, row = (owner or inside or options)[0]
-        merged.append([*row, f"c{index:04d}"])
-
-    def rms(rows: list[list[str]]) -> float:
-        return _rms(np.asarray([[float(r[1]), float(r[2]), float(r[3])] for r in rows])) if rows else math.nan
-
-    def pooled(key: str, count: str) -> float:
-        # RMS over every point of every chunk: the chunks' RMS weighted by their counts.
-        num = sum((c[key] or 0.0) ** 2 * (c[count] or 0) for c in per_chunk if c.get(key) is not None)
-        den = sum(c[count] or 0 for c in per_chunk if c.get(key) is not None)
-        return math.sqrt(num / den) if den else math.nan
-
-    inside_rows = [r for r in merged if r[4] == "yes"]
-    outside_rows = [r for r in merged if r[4] != "yes"]
-    registered = sum(c["registered"] or 0 for c in per_chunk)
-    total = sum(c["total"] or 0 for c in per_chunk)
-    reg_w = [(c["reprojection_px"], c["registered"]) for c in per_chunk if c.get("reprojection_px") is not None]
-    summary = {
-        "registered": registered,
-        "total": total,
-        "registered_fraction": round(registered / total, 4) if total else None,
-        "chunks": len(per_chunk),
-        "models": [m for c in per_chunk for m in (c["models"] or [])],
-        "points": sum(c["points"] or 0 for c in per_chunk),
-        "reprojection_px": _num(float(np.average([r for r, _ in reg_w], weights=[w for _, w in reg_w]))) if reg_w else None,
-        "gcp_rmse_m": _num(pooled("gcp_rmse_m", "gcps_used")),
-        "gcps_used": sum(c["gcps_used"] or 0 for c in per_chunk),
-        "checkpoint_rmse_m": _num(rms(inside_rows)),
-        "checkpoints": len(inside_rows),
-        "checkpoint_rmse_beyond_track_m": _num(rms(outside_rows)),
-        "checkpoints_beyond_track": len(outside_rows),
-        "gnss_rmse_m": _num(pooled("gnss_rmse_m", "registered")),
-        "georeferenced_by": "per chunk",
-        "seconds": round(sum(c["seconds"] or 0.0 for c in per_chunk), 3),
-        "per_chunk": per_chunk,
-    }
-    out_dir = project.stage_dir("reconstruction")
-    with atomic_dir(out_dir) as tmp:
-        (tmp / "checkpoints.csv").write_text(csv_text((*CHECKPOINT_COLUMNS, "chunk"), merged), encoding="utf-8")
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    return StageResult(outputs=[out_dir], warnings=warnings, summary={k: v for k, v in summary.items() if k != "per_chunk"})
-
-
 def _inputs(project: Project, settings: Settings) -> list[Path]:
     paths = []
     for p in (settings.inputs.gcps, settings.inputs.gcp_list):
         if p:
             paths.append(project.resolve(p))
     return paths
-
-
-def _applies(project: Project, settings: Settings) -> str | None:
-    """A model is only georeferenced through GNSS positions of the key frames (GCPs then refine it)."""
-    from railsight.stages.chunks import chunk_plan
-    from railsight.stages.ingest import STAGE as INGEST
-
-    if chunk_plan(project, settings) is not None:
-        return None  # the chunks' models are gathered
-
-    no_gnss = INGEST.applies(project, settings)
-    if no_gnss:
-        return f"{no_gnss}; a reconstruction could not be georeferenced"
-    return None
 
 
 STAGE = Stage(
@@ -1432,5 +1311,8 @@ STAGE = Stage(
     after=("keyframes", "chunks"),
     inputs=_inputs,
     run=run,
-    applies=_applies,
+    # A model is only georeferenced through GNSS positions of the key frames (GCPs then refine it).
+    needs=("ingest",),
+    needs_reason="{reason}; a reconstruction could not be georeferenced",
+    merge=merge_hook("railsight.stages.merge.reconstruct"),
 )

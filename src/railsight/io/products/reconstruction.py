@@ -33,9 +33,11 @@ __all__ = [
     "CheckpointRow",
     "Georef",
     "ReconstructionSummary",
+    "read_checkpoint_rows",
     "read_checkpoints",
     "read_georef",
     "read_summary",
+    "summary_number",
     "write_checkpoints",
     "write_georef",
     "write_summary",
@@ -215,6 +217,21 @@ def read_checkpoints(folder: Path) -> list[CheckpointRow]:
             return rows
     except OSError as exc:
         raise InputError(f"{path}: unreadable ({exc.__class__.__name__})", hint="run 'railsight reconstruct' first") from None
+
+
+def read_checkpoint_rows(path: Path) -> list[list[str]]:
+    """The rows of a ``checkpoints.csv``, cells as written, in :data:`CHECKPOINT_COLUMNS` order ("" for empty).
+
+    The chunk merge copies rows unchanged (adding a ``chunk`` column), so it
+    reads the cells as text rather than through :func:`read_checkpoints`.
+    """
+    with path.open(newline="", encoding="utf-8") as fh:
+        return [[row[c] or "" for c in CHECKPOINT_COLUMNS] for row in csv.DictReader(fh)]
+
+
+def summary_number(x: float | None) -> float | None:
+    """A figure of ``reconstruction/summary.json``: rounded to 5 decimals, None when missing or not finite."""
+    return None if x is None or not math.isfinite(x) else round(float(x), 5)
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -10,7 +10,7 @@ remote one).  The project's own ``reconstruct``, ``ortho`` and ``detect``
 stages then merge the chunks through their ``merge`` hooks
 (:mod:`railsight.stages.merge`: check points, a mosaic COG, rails joined
 across the seams), which the pipeline calls with the files written here
-(:func:`railsight.io.chunk_products.read_chunked_run`); its ``keyframes``
+(:func:`railsight.io.products.chunks.read_chunked_run`); its ``keyframes``
 stage does not apply.  Whether a project is mapped in chunks is
 :func:`railsight.pipeline.chunk_plan`.  A corridor that fits in one chunk is
 mapped whole, and this stage does not apply.
@@ -65,8 +65,8 @@ from railsight.config import Settings, settings_to_yaml
 from railsight.core.chunking import ChunkPlan, core_polygons
 from railsight.errors import ProcessingError, RailsightError
 from railsight.io.atomic import write_bytes_atomic, write_json_atomic
-from railsight.io.chunk_products import CHUNK_JSON, CORES, PLAN, SUMMARY, ChunkStatus
 from railsight.io.gpkg import line_layer, write_gpkg
+from railsight.io.products.chunks import CHUNK_JSON, CORES, PLAN, SUMMARY, ChunkStatus
 from railsight.pipeline import (
     CHUNK_STAGES,
     FRAMES,

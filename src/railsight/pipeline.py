@@ -28,8 +28,8 @@ import numpy as np
 from railsight.config import Settings
 from railsight.core.chunking import ChunkPlan, plan_corridor
 from railsight.errors import ParameterError, ProjectError, RailsightError
-from railsight.io.chunk_products import CHUNK_JSON, ChunkedRun, read_chunked_run
-from railsight.io.frame_columns import read_frame_columns
+from railsight.io.products.chunks import CHUNK_JSON, ChunkedRun, read_chunked_run
+from railsight.io.products.frames import FRAMES_CSV, read_frames
 from railsight.project import Manifest, Project, StageRecord, fingerprint_paths
 
 log = logging.getLogger(__name__)
@@ -41,7 +41,7 @@ _MODULE_PATHS = {"chunks": "railsight.chunked"}
 #: The stages run in every chunk of a project mapped in chunks, in order.
 CHUNK_STAGES = ("keyframes", "reconstruct", "ortho", "detect")
 #: Where the chunk plan reads the camera path (project-relative).
-FRAMES = "ingest/frames.csv"
+FRAMES = FRAMES_CSV
 
 
 class Progress(Protocol):
@@ -179,8 +179,9 @@ def chunk_plan(project: Project, settings: Settings) -> ChunkPlan | None:
     key = (str(path), st.st_mtime_ns, st.st_size, cfg.length_m, cfg.overlap_m)
     if key in _PLAN_CACHE:
         return _PLAN_CACHE[key]
-    f = read_frame_columns(path)
-    plan = plan_corridor(f.frame, f.video, f.e, f.n, f.gnss_ok, f.video_time_s, cfg.length_m, cfg.overlap_m)
+    f = read_frames(path)
+    video = np.where(f.video < 0, 0, f.video)  # a table without a video column is one video
+    plan = plan_corridor(f.frame, video, f.e, f.n, f.gnss_ok, f.video_time_s, cfg.length_m, cfg.overlap_m)
     _PLAN_CACHE.clear()
     _PLAN_CACHE[key] = plan
     return plan

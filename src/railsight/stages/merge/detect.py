@@ -23,9 +23,9 @@ from railsight.config import Settings
 from railsight.core import seams as sm
 from railsight.errors import InputError, ParameterError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
-from railsight.io.chunk_products import ChunkedRun
 from railsight.io.geotiff import OrthoReader
 from railsight.io.gpkg import write_gpkg
+from railsight.io.products.chunks import ChunkedRun
 from railsight.io.rails_gpkg import line_length, quicklook, rails_layers, read_track_vectors
 from railsight.pipeline import Progress, StageResult
 from railsight.project import Project
@@ -47,7 +47,7 @@ def merge(project: Project, settings: Settings, progress: Progress, run: Chunked
     progress
         Unused.
     run
-        The chunks, their cores and the camera path (:func:`railsight.io.chunk_products.read_chunked_run`).
+        The chunks, their cores and the camera path (:func:`railsight.io.products.chunks.read_chunked_run`).
 
     Returns
     -------

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from railsight.config import Settings
 from railsight.errors import InputError, ParameterError, ProcessingError
 from railsight.io.atomic import atomic_dir
-from railsight.io.chunk_products import ChunkedRun
+from railsight.io.products.chunks import ChunkedRun
 from railsight.io.rasters import DSM_NODATA, write_quicklook
 from railsight.pipeline import Progress, StageResult
 from railsight.project import Project
@@ -43,7 +43,7 @@ def merge(project: Project, settings: Settings, progress: Progress, run: Chunked
     progress
         Unused.
     run
-        The chunks and their cores (:func:`railsight.io.chunk_products.read_chunked_run`).
+        The chunks and their cores (:func:`railsight.io.products.chunks.read_chunked_run`).
 
     Returns
     -------

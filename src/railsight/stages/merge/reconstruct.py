@@ -12,7 +12,7 @@ from railsight.config import Settings
 from railsight.core.metrics import rms_3d
 from railsight.errors import ProjectError
 from railsight.io.atomic import atomic_dir
-from railsight.io.chunk_products import ChunkedRun
+from railsight.io.products.chunks import ChunkedRun
 from railsight.io.products.reconstruction import CHECKPOINT_COLUMNS, read_checkpoint_rows, summary_number
 from railsight.io.table import csv_text
 from railsight.pipeline import Progress, StageResult
@@ -38,7 +38,7 @@ def merge(project: Project, settings: Settings, progress: Progress, run: Chunked
     progress
         Unused: the merge is quick.
     run
-        The chunks, their cores (:func:`railsight.io.chunk_products.read_chunked_run`).
+        The chunks, their cores (:func:`railsight.io.products.chunks.read_chunked_run`).
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""Export helpers for the reconstruction: georeferenced PLY point clouds and key-frame tables.
+"""Export helpers for the reconstruction: georeferenced PLY point clouds, and COLMAP's pixel convention.
 
 The PLY is written with double-precision vertex coordinates in the project
 CRS (absolute easting, northing, height), because float32 cannot hold UTM
@@ -7,17 +7,15 @@ coordinates to better than about half a metre.
 
 from __future__ import annotations
 
-import csv
 import os
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.errors import InputError
 from railsight.io.atomic import atomic_path
 
-__all__ = ["COLMAP_PIXEL_OFFSET", "read_keyframes_csv", "write_ply"]
+__all__ = ["COLMAP_PIXEL_OFFSET", "write_ply"]
 
 # COLMAP pixel coordinates = OpenCV pixel coordinates + 0.5 (COLMAP's first pixel
 # centre is at (0.5, 0.5)).  Measured on the 10 km/h campaign: with the shift the
@@ -65,19 +63,3 @@ def write_ply(
             fh.write(rec.tobytes())
     return Path(path)
 
-
-def read_keyframes_csv(path: Path) -> list[dict[str, str]]:
-    """Rows of ``keyframes/keyframes.csv`` as dicts.
-
-    Raises
-    ------
-    InputError
-        If the file is missing or lacks the ``image`` column.
-    """
-    if not path.is_file():
-        raise InputError(f"{path}: no key frames", hint="run 'railsight keyframes' first")
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if reader.fieldnames is None or "image" not in reader.fieldnames:
-            raise InputError(f"{path}: has no 'image' column", hint="rerun 'railsight keyframes'")
-        return list(reader)

@@ -96,7 +96,9 @@ from railsight.core.metrics import rms_3d
 from railsight.core.timesync import GCP_PENDING
 from railsight.errors import InputError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
-from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, read_keyframes_csv, write_ply
+from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, write_ply
+from railsight.io.products.frames import read_frames
+from railsight.io.products.keyframes import read_keyframes
 from railsight.io.products.reconstruction import (
     CheckpointRow,
     Georef,
@@ -145,19 +147,14 @@ def _read_keyframes(project: Project, cfg: ReconstructSettings) -> _KeyFrames:
     if not meta_path.is_file():
         raise ProjectError(f"{meta_path}: missing", hint="run 'railsight keyframes' first")
     meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    rows = read_keyframes_csv(kf_dir / "keyframes.csv")
-    if len(rows) < cfg.min_keyframes:
+    table = read_keyframes(kf_dir / "keyframes.csv")
+    if len(table) < cfg.min_keyframes:
         raise ProcessingError(
-            f"only {len(rows)} key frame(s) in {kf_dir / 'keyframes.csv'}; a reconstruction needs at least {cfg.min_keyframes}",
+            f"only {len(table)} key frame(s) in {kf_dir / 'keyframes.csv'}; a reconstruction needs at least {cfg.min_keyframes}",
             hint="use a longer video or a higher keyframes.overlap",
         )
-    names, enh = [], []
-    for r in rows:
-        names.append(r["image"])
-        try:
-            enh.append([float(r.get("e") or "nan"), float(r.get("n") or "nan"), float(r.get("h") or "nan")])
-        except ValueError:
-            enh.append([math.nan] * 3)
+    names = [str(n) for n in table.image]
+    enh = np.column_stack([table.e, table.n, table.h])
     missing = [n for n in names if not (kf_dir / n).is_file()]
     if missing:
         raise ProjectError(f"key frame image {kf_dir / missing[0]} is missing ({len(missing)} in all)", hint="rerun 'railsight keyframes --force'")
@@ -210,40 +207,33 @@ class _Timing:
 
 def _read_timing(project: Project, kfs: _KeyFrames) -> _Timing | None:
     """The key frames' clock model from ingest's frames.csv and ingest.json, or None when ingest's outputs lack it."""
-    import csv
-
     from railsight.core.georef import Trajectory, forward_vectors, right_vectors
 
     ing = project.stage_dir("ingest")
     try:
         meta = json.loads((ing / "ingest.json").read_text(encoding="utf-8"))
-        with (ing / "frames.csv").open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
-        kf_rows = read_keyframes_csv(project.stage_dir("keyframes") / "keyframes.csv")
-    except (OSError, ValueError):
+        frames = read_frames(ing / "frames.csv")
+        kf_table = read_keyframes(project.stage_dir("keyframes") / "keyframes.csv")
+    except (OSError, ValueError, InputError):
         return None
     videos = meta.get("videos") or []
-    if not videos or not rows:
+    if not videos or not len(frames):
         return None
     starts = [int(v.get("first_frame", 0)) for v in videos]
-
-    def video_of(row: dict[str, str]) -> int:
-        if row.get("video") not in (None, ""):
-            return int(row["video"])
-        return int(np.searchsorted(starts, int(row["frame"]), side="right") - 1)
-
-    try:
-        frame = np.asarray([int(r["frame"]) for r in rows])
-        vid = np.asarray([video_of(r) for r in rows])
-        t = np.asarray([float(r["video_time_s"]) for r in rows])
-        xyz = np.asarray([[float(r[k] or "nan") for k in ("e", "n", "h")] for r in rows]) - kfs.origin
-        heading = np.asarray([float(r.get("heading_deg") or "nan") for r in rows])
-        ok = np.asarray([r.get("gnss_ok", "true") != "false" for r in rows]) & np.all(np.isfinite(xyz), axis=1)
-        by_frame = {int(f): i for i, f in enumerate(frame)}
-        kf_index = [by_frame[int(r["frame"])] for r in kf_rows]
-    except (KeyError, ValueError):
+    # A table without video numbers (an older ingest): each frame's video from where the videos start.
+    vid = np.where(frames.video >= 0, frames.video, np.searchsorted(starts, frames.frame, side="right") - 1)
+    t = frames.video_time_s
+    if not np.isfinite(t).all():
         return None
-    if [r["image"] for r in kf_rows] != kfs.names:
+    xyz = np.column_stack([frames.e, frames.n, frames.h]) - kfs.origin
+    heading = frames.heading_deg
+    ok = frames.gnss_ok & np.all(np.isfinite(xyz), axis=1)
+    by_frame = {int(f): i for i, f in enumerate(frames.frame)}
+    try:
+        kf_index = [by_frame[int(f)] for f in kf_table.frame]
+    except KeyError:
+        return None
+    if [str(n) for n in kf_table.image] != kfs.names:
         return None
     trajectories = []
     for v in range(len(videos)):
@@ -252,8 +242,8 @@ def _read_timing(project: Project, kfs: _KeyFrames) -> _Timing | None:
             return None
         order = np.argsort(t[m], kind="stable")
         trajectories.append(Trajectory(t[m][order], xyz[m][order]))
-    right = right_vectors(np.nan_tosummary_number(heading[kf_index]))
-    forward = forward_vectors(np.nan_tosummary_number(heading[kf_index]))
+    right = right_vectors(np.nan_to_num(heading[kf_index]))
+    forward = forward_vectors(np.nan_to_num(heading[kf_index]))
     arm = meta.get("lever_arm_m") or {}
     return _Timing(
         video=vid[kf_index], times=t[kf_index], trajectories=trajectories, right=right, forward=forward,

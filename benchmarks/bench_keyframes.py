@@ -115,7 +115,7 @@ def _long_video(camp: Path, work: Path, repeat: int, gop: int) -> Path:
 
 def seek_figure(video: Path, fraction: float, runs: int) -> None:
     """Print seconds to decode the last ``fraction`` of ``video`` through a seek and from its start."""
-    from railsight.stages.keyframes import _FrameSource
+    from railsight.io.video_reader import FrameSource
 
     with av.open(str(video)) as c:
         s = c.streams.video[0]
@@ -130,7 +130,7 @@ def seek_figure(video: Path, fraction: float, runs: int) -> None:
 
     def decode(seek: bool) -> float:
         t = time.perf_counter()
-        src = _FrameSource(video, start, stop, expect, seek=seek)
+        src = FrameSource(video, start, stop, expect, seek=seek)
         try:
             if seek and not src.seeked:
                 raise SystemExit(f"the seek did not check out: {src.seek_warning}")

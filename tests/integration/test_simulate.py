@@ -15,7 +15,7 @@ import pytest
 from pyproj import Transformer
 
 from railsight.io.campaign import read_campaign
-from railsight.io.video import iter_frames
+from railsight.io.video_reader import iter_bgr_frames
 from railsight.sim.campaign import simulate_campaign
 from railsight.sim.presets import campaign_spec
 
@@ -45,7 +45,7 @@ def test_layout_and_contracts(small_campaign: Path) -> None:
     camera = json.loads((truth / "camera.json").read_text())
     assert camera["valid_half_angle_deg"] == pytest.approx(44.30, abs=0.01)
     poses = _rows(truth / "poses.csv")
-    frames = sum(1 for _ in iter_frames(small_campaign / "video.mp4"))
+    frames = sum(1 for _ in iter_bgr_frames(small_campaign / "video.mp4"))
     assert len(poses) == frames
     gauge = np.array([float(r["gauge_mm"]) for r in _rows(truth / "gauge.csv")])
     assert np.median(gauge) == pytest.approx(1435.0, abs=0.01)
@@ -113,8 +113,8 @@ def test_same_seed_same_campaign(tmp_path: Path) -> None:
     simulate_campaign(tmp_path / "b", spec)
     for name in ("gnss.nmea", "gnss.gpx", "gcps.csv", "survey.csv", "truth/poses.csv", "calibration/board_03.png"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
-    frames_a = [f for _, f in iter_frames(tmp_path / "a" / "video.mp4")]
-    frames_b = [f for _, f in iter_frames(tmp_path / "b" / "video.mp4")]
+    frames_a = [f for _, f in iter_bgr_frames(tmp_path / "a" / "video.mp4")]
+    frames_b = [f for _, f in iter_bgr_frames(tmp_path / "b" / "video.mp4")]
     assert len(frames_a) == len(frames_b) and all(np.array_equal(x, y) for x, y in zip(frames_a, frames_b))
     other = campaign_spec("test-small", length_m=4.0, image_scale=0.25, calibration_views=6, seed=2)
     simulate_campaign(tmp_path / "c", other)
@@ -152,7 +152,7 @@ def test_paper_speeds_all_work(tmp_path: Path, speed_kph: float) -> None:
     summary = simulate_campaign(tmp_path / "c", spec)
     poses = _rows(tmp_path / "c" / "truth" / "poses.csv")
     speeds = np.array([float(r["speed_mps"]) for r in poses])
-    assert summary.frames == len(poses) == sum(1 for _ in iter_frames(tmp_path / "c" / "video.mp4"))
+    assert summary.frames == len(poses) == sum(1 for _ in iter_bgr_frames(tmp_path / "c" / "video.mp4"))
     assert np.median(speeds) == pytest.approx(speed_kph / 3.6, rel=0.15)
     distance = np.array([float(r["chainage_m"]) for r in poses])
     assert distance[-1] - distance[0] == pytest.approx(3.0, abs=speed_kph / 3.6 / 30 + 0.01)

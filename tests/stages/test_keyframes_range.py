@@ -25,7 +25,7 @@ from railsight.errors import InputError
 from railsight.io.campaign import read_campaign
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import Project, create_project, open_project
-from railsight.stages.keyframes import _FrameSource
+from railsight.io.video_reader import FrameSource
 
 GOP = 30
 TARGET = 0.90
@@ -157,7 +157,7 @@ def test_frames_after_a_seek_are_bit_identical(campaign: Path) -> None:
     # wanted frame's presentation), and mid-GOP.
     for start in (3 * GOP, 3 * GOP - 1, 2 * GOP + 13):
         stop = min(start + 40, len(frames) - 1)
-        src = _FrameSource(video, start, stop, {i: times[i] for i in range(start, stop + 1)})
+        src = FrameSource(video, start, stop, {i: times[i] for i in range(start, stop + 1)})
         try:
             assert src.seeked and src.seek_warning is None
             got = [src.get(i) for i in range(stop - start + 2)]
@@ -195,7 +195,7 @@ def _vfr_video(path: Path, n: int = 90) -> tuple[list[np.ndarray], list[float]]:
 def test_variable_frame_rate_falls_back_to_decoding_from_the_start(tmp_path: Path) -> None:
     frames, times = _vfr_video(tmp_path / "vfr.mp4")
     start = 50
-    src = _FrameSource(tmp_path / "vfr.mp4", start, 70, {i: times[i] for i in range(start, 71)})
+    src = FrameSource(tmp_path / "vfr.mp4", start, 70, {i: times[i] for i in range(start, 71)})
     try:
         assert not src.seeked and src.seek_warning and "did not check out" in src.seek_warning
         for i in range(21):

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from railsight.errors import ParameterError
-from railsight.io.video import iter_frames, video_info, write_video
+from railsight.io.video import write_video
+from railsight.io.video_reader import iter_bgr_frames, video_info
 
 
 def _frames(n: int, h: int = 72, w: int = 128) -> list[np.ndarray]:
@@ -25,7 +26,7 @@ def test_round_trip_count_pts_and_content(tmp_path: Path) -> None:
     info = video_info(out)
     assert (info["width"], info["height"], info["frames"]) == (128, 72, 45)
     assert abs(info["fps"] - 30.0) < 1e-9
-    got = list(iter_frames(out))
+    got = list(iter_bgr_frames(out))
     assert len(got) == 45
     pts = np.array([p for p, _ in got])
     np.testing.assert_allclose(pts, np.arange(45) / 30.0, atol=1e-9)

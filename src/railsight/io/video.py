@@ -1,25 +1,25 @@
-"""H.264 MP4 writing and simple frame reading with PyAV (no ffmpeg binary needed).
+"""H.264 MP4 writing with PyAV (no ffmpeg binary needed).
 
 Frames are BGR ``uint8`` arrays (OpenCV's layout).  Written files use libx264,
 ``yuv420p``, constant rate factor ``crf`` (18 keeps ballast texture good
 enough for feature matching) and a time base of ``1/fps`` so that the
 presentation time of frame ``k`` is exactly ``k / fps``.  Writing goes to a
 temporary name that is renamed into place only when the file is complete.
+Reading is :mod:`railsight.io.video_reader`.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from datetime import datetime, timezone
 from fractions import Fraction
-from pathlib import Path
 
 import av
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.errors import FormatError, InputError, ParameterError
+from railsight.errors import ParameterError
 from railsight.io.atomic import atomic_path
 
 
@@ -111,47 +111,3 @@ def write_video(
         finally:
             container.close()
     return count
-
-
-def iter_frames(path: str | os.PathLike[str]) -> Iterator[tuple[float, NDArray[np.uint8]]]:
-    """Decode a video, yielding ``(pts_seconds, bgr_frame)`` in presentation order.
-
-    Raises
-    ------
-    InputError
-        When the file is missing; :class:`~railsight.errors.FormatError` when it has no video stream.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"video {p} does not exist")
-    try:
-        container = av.open(str(p))
-    except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
-        raise FormatError(f"video {p} cannot be opened: {exc}") from exc
-    with container:
-        if not container.streams.video:
-            raise FormatError(f"video {p} has no video stream")
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        tb = stream.time_base
-        for frame in container.decode(stream):
-            pts = float(frame.pts * tb) if frame.pts is not None else float(frame.time or 0.0)
-            yield pts, frame.to_ndarray(format="bgr24")
-
-
-def video_info(path: str | os.PathLike[str]) -> dict[str, float | int]:
-    """Return ``width``, ``height``, ``fps`` and ``frames`` (as stored in the container) of a video."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"video {p} does not exist")
-    with av.open(str(p)) as container:
-        if not container.streams.video:
-            raise FormatError(f"video {p} has no video stream")
-        s = container.streams.video[0]
-        rate = s.average_rate or s.base_rate
-        return {
-            "width": int(s.codec_context.width),
-            "height": int(s.codec_context.height),
-            "fps": float(rate) if rate else 0.0,
-            "frames": int(s.frames),
-        }

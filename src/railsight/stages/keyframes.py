@@ -62,7 +62,6 @@ import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +82,7 @@ from railsight.errors import InputError, ParameterError
 from railsight.io.atomic import atomic_dir
 from railsight.io.camera_json import read_camera_json
 from railsight.io.table import csv_text
+from railsight.io.video_reader import FrameSource, SeekMismatch, small_luma
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project
 
@@ -237,254 +237,6 @@ def _plan_ranges(ingest_dir: Path, table: _FrameTable | None, n_videos: int) -> 
     return plan, warnings
 
 
-# --------------------------------------------------------------------------- decoding
-
-
-class _SeekMismatch(Exception):
-    """A frame decoded after a seek is not the frame its number says (variable frame rate, bad index)."""
-
-
-class _FrameSource:
-    """Decoding of one video's frames ``[start, stop]`` with a window of held frames.
-
-    Frames are numbered from ``start`` (index 0 is the video's frame
-    ``start``).  Frames ``[released, decoded)`` are held as PyAV frames (no
-    conversion); :meth:`get` decodes forward to a frame, :meth:`release`
-    forgets the frames below one.  Asking for a released frame is a bug.
-
-    With ``start > 0`` and ``seek``, the video is entered at the key frame at
-    or before ``start`` and each decoded frame is identified by its
-    timestamp (constant frame rate); the frame ``start`` must also lie
-    within half a frame of its ``expect_s`` time (frames.csv).  When that
-    does not check out the video is decoded from its start instead
-    (:attr:`seek_warning` says why); a frame later in the range that does
-    not check out raises :class:`_SeekMismatch` (the caller starts over
-    without seeking).  ``stop`` None: to the end of the video.
-    """
-
-    def __init__(
-        self,
-        path: Path,
-        start: int = 0,
-        stop: int | None = None,
-        expect_s: dict[int, float] | None = None,
-        seek: bool = True,
-    ) -> None:
-        if not path.is_file():
-            raise InputError(f"{path}: no such video file", hint="check inputs.video in railsight.yaml")
-        self.path = path
-        self.start = start
-        self._limit = None if stop is None else max(0, stop - start + 1)
-        self._expect = expect_s or {}
-        self._held: dict[int, Any] = {}
-        self.times: list[float] = []
-        self._start: float | None = None
-        self.ended = False
-        self.error: str | None = None
-        self.released = 0
-        self.seeked = False
-        self.seek_warning: str | None = None
-        self._skip = 0
-        # Set by a seek that checks out: frame numbers from timestamps.
-        self._fps = Fraction(1)
-        self._tb = Fraction(1)
-        self._start_pts = 0
-        self._next = 0
-        self._open()
-        if start > 0 and seek:
-            reason = self._seek()
-            if reason is not None:
-                self.seek_warning = (
-                    f"{path.name}: seeking to frame {start} did not check out ({reason}); decoded from the video's start instead"
-                )
-                self._container.close()
-                self._open()
-                self._held.clear()
-                self.times.clear()
-        if start > 0 and not self.seeked:
-            self._skip = start
-
-    def _open(self) -> None:
-        import av
-
-        try:
-            self._container = av.open(str(self.path), metadata_errors="replace")
-        except (av.FFmpegError, OSError, ValueError) as exc:
-            raise InputError(f"{self.path}: cannot open the video ({exc.__class__.__name__})", hint="check the file plays") from None
-        if not self._container.streams.video:
-            self._container.close()
-            raise InputError(f"{self.path}: has no video stream", hint="give the camera's MP4 file")
-        stream = self._container.streams.video[0]
-        stream.thread_type = "AUTO"
-        self._stream = stream
-        self.width = int(stream.codec_context.width)
-        self.height = int(stream.codec_context.height)
-        self.frame_count = int(stream.frames or 0)
-        self._iter = self._container.decode(stream)
-
-    @property
-    def expected_frames(self) -> int:
-        """Frames the range should hold (the declared count less ``start`` when open-ended)."""
-        if self._limit is not None:
-            return self._limit
-        return max(0, self.frame_count - self.start)
-
-    def _seek(self) -> str | None:
-        """Enter the video at frame ``start`` by a seek; None when it checked out, else why not."""
-        import av
-
-        from railsight.io.video_reader import pts_frame_index, seek_before_frame, stream_frame_rate
-
-        stream = self._stream
-        fps = stream_frame_rate(stream)
-        if fps is None or stream.time_base is None:
-            return "the stream declares no frame rate"
-        if self.start not in self._expect:
-            return f"frames.csv gives no video_time_s for frame {self.start}"
-        self._fps, self._tb = fps, Fraction(stream.time_base)
-        self._start_pts = int(stream.start_time or 0)
-        back = 0
-        # A demuxer's index may place the key frame found after the wanted
-        # frame (B-frame delay); step back further and try again.
-        for _ in range(4):
-            try:
-                seek_before_frame(self._container, stream, self.start - back, fps)
-                self._iter = self._container.decode(stream)
-                prev: int | None = None
-                for frame in self._iter:
-                    if frame.pts is None:
-                        return "a frame without a timestamp"
-                    idx = pts_frame_index(frame.pts, self._start_pts, self._tb, fps)
-                    if prev is not None and idx != prev + 1:
-                        return f"frame numbers from timestamps jump from {prev} to {idx}: not a constant frame rate"
-                    if prev is None and idx > self.start:
-                        break
-                    prev = idx
-                    if idx == self.start:
-                        t = float((frame.pts - self._start_pts) * self._tb)
-                        want = self._expect[self.start]
-                        if abs(t - want) > 0.5 / float(fps):
-                            return f"it is at {t:.4f} s in the video, frames.csv says {want:.4f} s"
-                        self.seeked = True
-                        self._next = idx
-                        self._record(frame, t)
-                        return None
-                else:
-                    return "the video ended before the frame"
-            except (av.FFmpegError, EOFError, OSError) as exc:
-                return f"{exc.__class__.__name__} while seeking"
-            back = max(2 * back, int(round(float(fps))))
-        return "every seek landed after the frame"
-
-    def _record(self, frame: Any, t: float) -> None:
-        index = len(self.times)
-        self.times.append(t)
-        if index >= self.released:
-            self._held[index] = frame
-
-    def _decode_one(self) -> bool:
-        import av
-
-        if self.ended:
-            return False
-        if self._limit is not None and len(self.times) >= self._limit:
-            self.ended = True
-            return False
-        try:
-            frame = next(self._iter)
-            while self._skip > 0:
-                # Sequential decoding into a range: frames before it are dropped.
-                self._note_start(frame)
-                self._skip -= 1
-                frame = next(self._iter)
-        except StopIteration:
-            self.ended = True
-            return False
-        except (av.FFmpegError, EOFError, OSError) as exc:
-            self.ended = True
-            self.error = f"{self.path}: decoding stopped after {self.start + len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
-            return False
-        if self.seeked:
-            self._next += 1
-            from railsight.io.video_reader import pts_frame_index
-
-            idx = None if frame.pts is None else pts_frame_index(frame.pts, self._start_pts, self._tb, self._fps)
-            if idx != self._next:
-                raise _SeekMismatch(f"frame {self._next} after the seek has the timestamp of frame {idx}")
-            t = float((frame.pts - self._start_pts) * self._tb)
-            want = self._expect.get(idx)
-            if want is not None and abs(t - want) > 0.5 / float(self._fps):
-                raise _SeekMismatch(f"frame {idx} is at {t:.4f} s in the video, frames.csv says {want:.4f} s")
-            self._record(frame, t)
-            return True
-        self._note_start(frame)
-        assert self._start is not None
-        self._record(frame, self._ts(frame) - self._start)
-        return True
-
-    @staticmethod
-    def _ts(frame: Any) -> float:
-        return float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time or 0.0)
-
-    def _note_start(self, frame: Any) -> None:
-        # Times count from the first decoded frame of the video (as ingest's).
-        if self._start is None:
-            self._start = self._ts(frame)
-
-    def get(self, index: int) -> Any | None:
-        """The PyAV frame ``index`` (None past the end)."""
-        if index < self.released:
-            raise RuntimeError(f"frame {index} was released")
-        while len(self.times) <= index:
-            if not self._decode_one():
-                return None
-        return self._held[index]
-
-    def release(self, below: int) -> None:
-        """Forget frames below ``below``."""
-        for i in range(self.released, min(below, len(self.times))):
-            self._held.pop(i, None)
-        self.released = max(self.released, below)
-
-    def drain(self) -> None:
-        """Decode to the end of the range (for the frame count and times) without holding anything."""
-        self.release(1 << 62)
-        while self._decode_one():
-            pass
-
-    def close(self) -> None:
-        self._held.clear()
-        self._container.close()
-
-
-#: Pixel formats whose first plane is the 8-bit luma.
-_PLANAR_LUMA = frozenset(("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"))
-
-
-def _luma(frame: Any) -> NDArray[np.uint8]:
-    """The full-size gray (luma) image of a PyAV frame, without a colour conversion where possible."""
-    if frame.format.name in _PLANAR_LUMA:
-        plane = frame.planes[0]
-        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
-    return frame.to_ndarray(format="gray")
-
-
-def _small_luma(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
-    """The luma of a PyAV frame area-downscaled to ``size`` (``(width, height)``).
-
-    libswscale scales in the frame's own pixel format (no range or colour
-    conversion, so the values are the luma's, as :func:`_luma` gives) and
-    reads the 1080p plane about five times faster than ``cv2.resize``
-    (INTER_AREA) on it; the two agree to one grey level.
-    """
-    w, h = size
-    if frame.format.name in _PLANAR_LUMA:
-        small = frame.reformat(w, h, format=frame.format.name, interpolation="AREA")
-        plane = small.planes[0]
-        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:h, :w].copy()
-    return cv2.resize(_luma(frame), size, interpolation=cv2.INTER_AREA)
-
-
 # --------------------------------------------------------------------------- geometry
 
 
@@ -595,7 +347,7 @@ class _VideoSelection:
 
 
 def _select_in_video(
-    source: _FrameSource,
+    source: FrameSource,
     first_frame: int,
     geometry_for: Any,
     cfg: KeyframesSettings,
@@ -609,7 +361,7 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             break
-        samples.append(_small_luma(fr, _small_size(source.width, source.height, cfg.match_width)))
+        samples.append(small_luma(fr, _small_size(source.width, source.height, cfg.match_width)))
     if len(samples) < MIN_FRAMES:
         raise InputError(
             f"{source.path}: too short ({len(samples)} frame{'s' if len(samples) != 1 else ''}); key frames need at least {MIN_FRAMES}",
@@ -629,7 +381,7 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             return None
-        small = _small_luma(fr, geo.small_size)
+        small = small_luma(fr, geo.small_size)
         if geo.small_maps is not None:
             small = cv2.remap(small, geo.small_maps.map_x, geo.small_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
         f = ov.detect_features(small, region, detector, cfg.feature, bounds=region_bounds, mask_u8=region_u8)
@@ -798,8 +550,8 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
                 pending.append(pool.submit(work))
 
             def select(seek: bool, path: Path = path, rng: _Range = rng, base: int = base, expect: dict[int, float] = expect,
-                       write_key: Any = write_key, geometry_for: Any = geometry_for) -> tuple[_VideoSelection, _FrameSource]:
-                source = _FrameSource(path, rng.start, rng.stop, expect, seek=seek)
+                       write_key: Any = write_key, geometry_for: Any = geometry_for) -> tuple[_VideoSelection, FrameSource]:
+                source = FrameSource(path, rng.start, rng.stop, expect, seek=seek)
                 if source.seek_warning:
                     log.warning("%s", source.seek_warning)
                     warnings.append(source.seek_warning)
@@ -811,7 +563,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
 
             try:
                 res, source = select(seek=True)
-            except _SeekMismatch as exc:
+            except SeekMismatch as exc:
                 # Identity lost inside the range: start this video over from
                 # its start, dropping what the attempt wrote.
                 for fut in pending:

@@ -27,7 +27,7 @@ from railsight.io.nmea import write_nmea
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import create_project
 from railsight.sim.gnss import GnssFixes, simulate_gnss
-from railsight.stages.ingest import detect_gnss_kind, read_gnss
+from railsight.io.gnss_input import detect_gnss_kind, read_gnss
 
 FPS = 30
 N_FRAMES = 240

@@ -21,12 +21,17 @@ ambiguity instead of the formal one of its peak.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from railsight.core.trajectory import Track
 from railsight.errors import ProcessingError
 
 FloatArray = NDArray[np.float64]
@@ -774,3 +779,237 @@ def offset_from_gpsu(video_t: FloatArray, utc: FloatArray, min_sigma_s: float = 
     spread = float(np.std(inliers, ddof=1)) if inliers.size > 1 else scale
     sigma = float(max(spread / np.sqrt(inliers.size), min_sigma_s))
     return ClockOffset(offset, sigma, "gpsu", float(inliers.size / packets.size))
+
+
+# --------------------------------------------------------------------------- synchronising one video
+
+
+@dataclass(frozen=True)
+class ClockSync:
+    """Settings of the clock synchronisation (:func:`sync_clock`; ``ingest.*`` in railsight.yaml).
+
+    Attributes
+    ----------
+    clock_offset_s, clock_offset_sigma_s
+        A hand-set offset (None: not set) and its 1-sigma.
+    creation_time_sigma_s
+        1-sigma of the MP4 ``creation_time`` prior.
+    sync_search_s
+        Offsets searched around a prior, seconds either way.
+    sync_min_correlation
+        Weakest correlation accepted from the speed and heading-rate profiles.
+    stop_speed_mps
+        Below this speed the train counts as stopped.
+    """
+
+    clock_offset_s: float | None
+    clock_offset_sigma_s: float
+    creation_time_sigma_s: float
+    sync_search_s: float
+    sync_min_correlation: float
+    stop_speed_mps: float
+
+
+SOURCES = ("manual", "gpsu", "creation_time", "speed", "heading_rate", "stops", GCP_PENDING)
+
+
+@dataclass
+class ClockCandidate:
+    """One source of the clock offset as tried (``ingest.json``'s ``clock_candidates``)."""
+
+    source: str
+    clock: ClockOffset | None  # absolute offset; None where the source gave none
+    note: str
+    used: bool = False
+
+    def as_json(self) -> dict[str, Any]:
+        c = self.clock
+        score = c.correlation if c is not None and math.isfinite(c.correlation) else None
+        return {
+            "source": self.source,
+            "offset_s": c.offset_s if c is not None else None,
+            "sigma_s": c.sigma_s if c is not None else None,
+            "score": score,
+            "used": self.used,
+            "note": self.note,
+        }
+
+
+def _search_window(
+    vt: FloatArray, track: Track, prior: ClockOffset | None, cfg: ClockSync
+) -> tuple[float, float] | None:
+    """Offsets (relative clock) worth searching: inside the GNSS log, and near a prior when there is one."""
+    t0, t1 = track.smooth.t0, track.smooth.t1
+    if not vt.size or vt[-1] <= vt[0]:
+        return None
+    slack = 0.2 * (vt[-1] - vt[0])
+    full = (t0 - vt[0] - slack, t1 - vt[-1] + slack)
+    if prior is None:
+        return full
+    # A prior can be badly wrong (a camera clock minutes off): search well beyond its sigma.
+    reach = min(cfg.sync_search_s, max(10.0 * prior.sigma_s, 2.0)) if prior.method == "manual" else cfg.sync_search_s
+    rel = prior.offset_s - track.t_ref
+    lo, hi = max(full[0], rel - reach), min(full[1], rel + reach)
+    return (lo, hi) if lo < hi else full
+
+
+def _creation_prior(times_s: FloatArray, created: float | None, track: Track, cfg: ClockSync) -> ClockCandidate:
+    name = "creation_time"
+    if created is None:
+        return ClockCandidate(name, None, "the video has no creation_time")
+    stamp = f"{datetime.fromtimestamp(created, UTC):%Y-%m-%dT%H:%M:%SZ}"
+    duration = float(times_s[-1] - times_s[0]) if times_s.size else 0.0
+    rel = created - track.t_ref
+    if rel + duration < track.smooth.t0 - cfg.sync_search_s or rel > track.smooth.t1 + cfg.sync_search_s:
+        return ClockCandidate(name, None, f"creation_time {stamp} is far from the GNSS log (another clock or time zone); not used")
+    # A whole-second stamp of the start: on average half a second early.
+    clock = ClockOffset(
+        created + 0.5, cfg.creation_time_sigma_s, "creation-time", weak=True,
+        note=f"{stamp} + 0.5 s (whole-second stamp), sigma ingest.creation_time_sigma_s",
+    )
+    return ClockCandidate(name, clock, clock.note)
+
+
+def _measured(
+    name: str, fn: Any, track: Track, *args: Any, **kwargs: Any
+) -> ClockCandidate:
+    """Run one data-driven estimator (relative clock); its failure is a note, not a stop."""
+    try:
+        rel: ClockOffset = fn(*args, **kwargs)
+    except ProcessingError as exc:
+        return ClockCandidate(name, None, exc.message)
+    clock = ClockOffset(
+        rel.offset_s + track.t_ref, rel.sigma_s, rel.method, rel.correlation, rel.weak, rel.note
+    )
+    return ClockCandidate(name, clock, rel.note)
+
+
+def sync_clock(
+    path: Path,
+    times_s: FloatArray,
+    creation_time: float | None,
+    motion: tuple[FloatArray, FloatArray, FloatArray] | None,
+    track: Track,
+    gpsu: ClockOffset | None,
+    cfg: ClockSync,
+    warnings: list[str],
+    count_gcps: Callable[[], int] = lambda: 0,
+) -> tuple[ClockOffset, list[ClockCandidate]]:
+    """The clock offset of one video from every source there is, the best taken and cross-checked.
+
+    Parameters
+    ----------
+    path
+        The video (for the messages).
+    times_s
+        Its frame times (video clock).
+    creation_time
+        Its container's ``creation_time`` (POSIX seconds), or None.
+    motion
+        Image motion ``(time, speed, yaw rate)`` on the video clock; None
+        where not measured (the GPS time or a sharp hand-set offset fixes the clock).
+    track
+        The GNSS track.
+    gpsu
+        The GoPro GPS-time offset of this video, if any.
+    cfg
+        Hand-set offset and search settings.
+    warnings
+        Appended to: disagreements, a weak or provisional clock.
+    count_gcps
+        The project's GCP count (asked only when no source gives the offset).
+
+    Returns
+    -------
+    tuple
+        The offset chosen (absolute: GNSS POSIX time = video time + offset)
+        and every candidate as tried.
+
+    With no source at all but 3 or more GCPs (``count_gcps``), a provisional
+    offset (:func:`railsight.core.timesync.provisional_offset`, source
+    ``none-gcp-pending``) that reconstruct replaces with one fitted to the GCPs.
+
+    Raises
+    ------
+    ProcessingError
+        No source at all gave an offset, and fewer than 3 GCPs.
+    """
+    cands: dict[str, ClockCandidate] = {}
+    manual = None
+    if cfg.clock_offset_s is not None:
+        manual = ClockOffset(
+            float(cfg.clock_offset_s), float(cfg.clock_offset_sigma_s), "manual",
+            note="ingest.clock_offset_s, sigma ingest.clock_offset_sigma_s",
+        )
+        cands["manual"] = ClockCandidate("manual", manual, manual.note)
+    else:
+        cands["manual"] = ClockCandidate("manual", None, "ingest.clock_offset_s not set")
+    cands["gpsu"] = (
+        ClockCandidate("gpsu", gpsu, f"GoPro GPS time, {gpsu.correlation:.0%} of the packets agree")
+        if gpsu is not None
+        else ClockCandidate("gpsu", None, "no GoPro GPS time for this video")
+    )
+    cands["creation_time"] = _creation_prior(times_s, creation_time, track, cfg)
+    if motion is None:
+        why = "not measured: the GoPro GPS time or a hand-set offset within a frame period fixes the clock"
+        for name in ("speed", "heading_rate", "stops"):
+            cands[name] = ClockCandidate(name, None, why)
+    else:
+        vt, vs, vy = motion
+        prior = manual or cands["creation_time"].clock
+        search = _search_window(vt, track, prior, cfg)
+        rel_prior = (prior.offset_s - track.t_ref, prior.sigma_s) if prior is not None else None
+        t0, t1 = track.smooth.t0, track.smooth.t1
+        gt = np.arange(t0, t1, 0.05)
+        ve, vn, _ = track.smooth.velocity(gt)
+        gs = np.hypot(ve, vn)
+        step = None
+        if search is not None and vt.size > 1:
+            # Cap the lag count: the coarse grid only has to land beside the peak.
+            step = max(float(np.median(np.diff(vt))), (search[1] - search[0]) / 20_000)
+        cands["speed"] = _measured(
+            "speed", offset_from_speed_correlation, track, vt, vs, gt, gs, search=search, step_s=step,
+            min_correlation=cfg.sync_min_correlation, prior=rel_prior,
+        )
+        cands["heading_rate"] = _measured(
+            "heading_rate", offset_from_heading_rate, track, vt, vy, gt,
+            heading_rate(gt, ve, vn, max(cfg.stop_speed_mps, 0.3)), search=search, step_s=step,
+            min_correlation=cfg.sync_min_correlation, prior=rel_prior,
+        )
+        cands["stops"] = _measured(
+            "stops", offset_from_stops, track, vt, vs, gt, gs, search=search, stop_speed_mps=cfg.stop_speed_mps,
+        )
+    found = [c.clock for c in cands.values() if c.clock is not None]
+    if not found:
+        notes = "; ".join(f"{c.source}: {c.note}" for c in cands.values())
+        n_gcps = count_gcps()
+        if n_gcps < 3 or not times_s.size:
+            raise ProcessingError(
+                f"{path}: cannot synchronise the video with GNSS: no source gives the clock offset ({notes}), "
+                f"and the project has {n_gcps} GCPs (kind gcp in inputs.gcps; 3 seen in the video would fix the clock)",
+                hint="set ingest.clock_offset_s (GNSS UTC POSIX seconds at video time 0) and ingest.clock_offset_sigma_s "
+                "in railsight.yaml, or give at least 3 GCPs in inputs.gcps",
+            )
+        # GCPs seen in the video are a source too: reconstruct fits the clock to them.  Until
+        # then the video sits in the middle of the log, flagged (the key frames do not need
+        # the precise clock: they are picked by image overlap).
+        rel = provisional_offset(float(times_s[0]), float(times_s[-1]), track.smooth.t0, track.smooth.t1)
+        pending = replace(rel, offset_s=rel.offset_s + track.t_ref)
+        cands[GCP_PENDING] = ClockCandidate(GCP_PENDING, pending, pending.note, used=True)
+        warnings.append(
+            f"{path.name}: no source gives the clock offset ({notes}); a provisional clock (the video in the middle of the "
+            f"GNSS log, +-{pending.sigma_s:.1f} s, clock_source {GCP_PENDING}) is used until reconstruct fits it to the "
+            f"{n_gcps} GCPs; positions in frames.csv are provisional"
+        )
+        return pending, list(cands.values())
+    chosen, disagree = choose_offset(found, prefer="manual" if manual is not None else None)
+    for c in cands.values():
+        c.used = c.clock is not None and c.clock.method == chosen.method
+    warnings.extend(f"{path.name}: {w}" for w in disagree)
+    if chosen.weak:
+        warnings.append(
+            f"{path.name}: weak clock sync: {chosen.source} gives the offset only to +-{chosen.sigma_s:.2f} s "
+            f"({chosen.note}); reconstruct refines it from the GCPs within that sigma, or set ingest.clock_offset_s "
+            "and ingest.clock_offset_sigma_s"
+        )
+    return chosen, list(cands.values())

@@ -7,13 +7,18 @@ seconds on one clock.
 from __future__ import annotations
 
 import heapq
+import logging
+import math
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import make_smoothing_spline
 
-from railsight.errors import ProcessingError
+from railsight.errors import InputError, ProcessingError
+
+log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -341,3 +346,141 @@ def group_clips(
     # Renumber so clips are 0..k-1 with no gaps.
     _, clip = np.unique(clip, return_inverse=True)
     return clip.astype(np.int64), stopped
+
+
+# --------------------------------------------------------------------------- cleaned track
+
+
+@dataclass(frozen=True)
+class TrackCleaning:
+    """How GNSS fixes are cleaned and smoothed into a :class:`Track`.
+
+    Attributes
+    ----------
+    max_speed_mps, max_accel_mps2, gnss_noise_m
+        The outlier test (:func:`reject_outliers`).
+    smoothing_s
+        Smoothing bandwidth in seconds; None: chosen by cross-validation
+        (:func:`fast_gcv_bandwidth`).
+    """
+
+    max_speed_mps: float
+    max_accel_mps2: float
+    gnss_noise_m: float
+    smoothing_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Track:
+    """The cleaned, smoothed antenna track on a relative clock ``t = utc - t_ref``."""
+
+    t_ref: float
+    fixes: TrackFixes  # all fixes after sorting/deduplication (relative times)
+    kept: NDArray[np.bool_]
+    smooth: SmoothTrack
+
+    @property
+    def kept_t(self) -> FloatArray:
+        """Times of the kept fixes."""
+        return self.fixes.t[self.kept]
+
+
+def build_track(
+    utc: FloatArray, e: FloatArray, n: FloatArray, h: FloatArray, params: TrackCleaning, names: str = ""
+) -> Track:
+    """Reject outliers and smooth the merged fixes.
+
+    Parameters
+    ----------
+    utc, e, n, h
+        The fixes: POSIX seconds (increasing), projected metres, height (NaN where unknown).
+    params
+        Outlier test and smoothing.
+    names
+        The GNSS files, for the messages.
+
+    Raises
+    ------
+    InputError
+        Fewer than 5 usable fixes.
+    """
+    return clean_fixes(utc, e, n, h, params, names).result()
+
+
+class PendingTrack:
+    """The cleaned fixes and, possibly still being computed, the smoothed track."""
+
+    def __init__(self, t_ref: float, fixes: TrackFixes, kept: NDArray[np.bool_], smooth: Future[SmoothTrack] | SmoothTrack) -> None:
+        self._t_ref, self._fixes, self._kept, self._smooth = t_ref, fixes, kept, smooth
+
+    def result(self) -> Track:
+        """The :class:`Track` (waits for the smoothing)."""
+        smooth = self._smooth.result() if isinstance(self._smooth, Future) else self._smooth
+        return Track(self._t_ref, self._fixes, self._kept, smooth)
+
+
+def _smooth(used: TrackFixes, params: TrackCleaning, follow: bool = False) -> SmoothTrack:
+    if params.smoothing_s is not None:
+        bandwidth = params.smoothing_s
+    elif follow:
+        # A camera's own GPS stream is already its receiver's filtered solution,
+        # resampled: follow it (a third of a sample interval), do not smooth it again.
+        bandwidth = float(np.median(np.diff(used.t))) / 3.0
+    else:
+        bandwidth = fast_gcv_bandwidth(used)
+    log.info("track smoothing bandwidth %.3f s", bandwidth)
+    return smooth_track(used, bandwidth_s=bandwidth)
+
+
+def clean_fixes(
+    utc: FloatArray,
+    e: FloatArray,
+    n: FloatArray,
+    h: FloatArray,
+    params: TrackCleaning,
+    names: str = "",
+    pool: Executor | None = None,
+    follow: bool = False,
+) -> PendingTrack:
+    """Check and clean the fixes now (errors come before any decoding); smooth them in ``pool`` if given.
+
+    The smoothing (bandwidth by cross-validation) is the costly part and is
+    not needed before the clock is known, so the stage runs it beside the
+    video decoding, on a core the decoder leaves idle.
+
+    Parameters
+    ----------
+    utc, e, n, h
+        The fixes (see :func:`build_track`).
+    params
+        Outlier test and smoothing.
+    names
+        The GNSS files, for the messages.
+    pool
+        Runs the smoothing; None: smooth now.
+    follow
+        The fixes are a camera's own filtered GPS stream: follow it, do not smooth it again.
+
+    Raises
+    ------
+    InputError
+        Fewer than 5 usable fixes.
+    """
+    t_ref = math.floor(float(utc[0])) if utc.size else 0.0
+    h = h.copy()
+    if np.isfinite(h).any():
+        good = np.isfinite(h)
+        h[~good] = np.interp(utc[~good], utc[good], h[good])
+    else:
+        h[:] = 0.0  # a 2-D log: heights unknown, positions stay usable
+    fixes = sort_and_dedupe(TrackFixes(utc - t_ref, e, n, h))
+    if len(fixes) < 5:
+        raise InputError(f"{names}: only {len(fixes)} usable GNSS fixes; at least 5 are needed", hint="check the log has a fix")
+    kept = reject_outliers(fixes, params.max_speed_mps, params.max_accel_mps2, params.gnss_noise_m)
+    if kept.sum() < 5:
+        raise InputError(f"{names}: only {int(kept.sum())} GNSS fixes survive the outlier test", hint="raise ingest.max_accel_mps2 or check the log")
+    used = fixes.subset(kept)
+    smooth: Future[SmoothTrack] | SmoothTrack = (
+        pool.submit(_smooth, used, params, follow) if pool is not None else _smooth(used, params, follow)
+    )
+    return PendingTrack(t_ref, fixes, kept, smooth)

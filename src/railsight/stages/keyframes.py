@@ -61,7 +61,7 @@ import logging
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -462,6 +462,203 @@ def _fmt(value: float | None, digits: int) -> str:
     return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _check_overlap(cfg: KeyframesSettings) -> None:
+    if not 0.5 < cfg.overlap < 0.99:
+        raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
+
+
+def _load_camera(project: Project, settings: Settings, warnings: list[str]) -> tuple[Any, Path | None]:
+    """The lens to undistort with and its file (None, None: the raw frames, with a warning)."""
+    cam_file = camera_path(project, settings)
+    if cam_file is None:
+        warnings.append("no camera calibration (calibration/camera.json or inputs.camera): key frames are the raw, distorted frames")
+        return None, None
+    if not cam_file.is_file():
+        raise InputError(f"{cam_file}: no such camera.json", hint="check inputs.camera, or run 'railsight calibrate'")
+    return read_camera_json(cam_file).camera, cam_file
+
+
+def _load_frame_table(project: Project, warnings: list[str]) -> _FrameTable | None:
+    table = _read_frames_csv(project.stage_dir("ingest") / "frames.csv")
+    if table is None:
+        warnings.append("no ingest/frames.csv: key frames have no positions, and spacing is predicted from the frames alone")
+    return table
+
+
+class _KeyWriter:
+    """Writes the key frames' images and masks in a worker thread (at most ``MAX_PENDING_WRITES`` queued)."""
+
+    def __init__(self, folder: Path, pool: ThreadPoolExecutor, jpeg_quality: int) -> None:
+        self.folder, self.pool, self.jpeg_quality = folder, pool, jpeg_quality
+        (folder / "images").mkdir()
+        (folder / "masks").mkdir()
+        self.pending: list[Future[None]] = []
+        self.mask_png: dict[int, bytes] = {}
+        self.written: list[str] = []  # names written for the current video
+
+    def write(self, name: str, frame: Any, geo: _Geometry) -> None:
+        """Queue key frame ``name`` (a PyAV frame) for undistortion and writing."""
+        self.written.append(name)
+        key = id(geo)
+        if key not in self.mask_png:
+            _, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
+            self.mask_png[key] = buf.tobytes()
+        png = self.mask_png[key]
+        folder, quality = self.folder, self.jpeg_quality
+
+        def work() -> None:
+            # The colour conversion, undistortion and JPEG coding (the
+            # bulk of a key frame's cost; OpenCV and libswscale release
+            # the GIL) overlap with decoding and matching.
+            img = geo.undistort_full(frame.to_ndarray(format="bgr24"))
+            _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            (folder / "images" / name).write_bytes(buf.tobytes())
+            (folder / "masks" / f"{name}.png").write_bytes(png)
+
+        # Bound the backlog: each queued key frame holds a decoded frame.
+        while len(self.pending) >= MAX_PENDING_WRITES:
+            self.pending.pop(0).result()
+        self.pending.append(self.pool.submit(work))
+
+    def wait(self) -> None:
+        """Wait for every queued write."""
+        for fut in self.pending:
+            fut.result()
+        self.pending.clear()
+
+    def discard(self) -> None:
+        """Wait for the queued writes, then delete what the current video wrote."""
+        self.wait()
+        for name in self.written:
+            (self.folder / "images" / name).unlink(missing_ok=True)
+            (self.folder / "masks" / f"{name}.png").unlink(missing_ok=True)
+        self.written.clear()
+
+
+def _select_video(
+    path: Path, rng: _Range, base: int, expect: dict[int, float], geometry_for: Any, cfg: KeyframesSettings,
+    table: _FrameTable | None, writer: _KeyWriter, progress: Progress, warnings: list[str],
+) -> tuple[_VideoSelection, FrameSource]:
+    """The key frames of one video's range: entered by a seek, else (identity lost inside it) decoded from its start."""
+    writer.written = []
+
+    def write_key(local: int, frame: Any, geo: _Geometry) -> None:
+        writer.write(f"{base + local:06d}.jpg", frame, geo)
+
+    def select(seek: bool) -> tuple[_VideoSelection, FrameSource]:
+        source = FrameSource(path, rng.start, rng.stop, expect, seek=seek)
+        if source.seek_warning:
+            log.warning("%s", source.seek_warning)
+            warnings.append(source.seek_warning)
+        progress.start(float(max(source.expected_frames, 1)), f"key frames of {path.name}")
+        try:
+            return _select_in_video(source, base, geometry_for, cfg, table, write_key, progress), source
+        finally:
+            source.close()
+
+    try:
+        res, source = select(seek=True)
+    except SeekMismatch as exc:
+        # Identity lost inside the range: start this video over from
+        # its start, dropping what the attempt wrote.
+        writer.discard()
+        message = f"{path.name}: {exc} (seeked to frame {rng.start}); decoded from the video's start instead"
+        log.warning("%s", message)
+        warnings.append(message)
+        res, source = select(seek=False)
+    writer.wait()
+    return res, source
+
+
+@dataclass
+class _Tally:
+    """What the videos' selections add up to (keyframes.csv's rows and keyframes.json's figures)."""
+
+    rows: list[list[str]] = field(default_factory=list)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    videos: list[dict[str, Any]] = field(default_factory=list)
+    measurements: int = 0
+    frames: int = 0
+    matrix: NDArray[np.float64] | None = None
+    image_size: tuple[int, int] | None = None
+
+
+def _add_video(
+    tally: _Tally, path: Path, base: int, res: _VideoSelection, source: FrameSource, geo: _Geometry,
+    table: _FrameTable | None, cfg: KeyframesSettings, warnings: list[str],
+) -> None:
+    """Add one video's key frames, gaps and figures to ``tally``, with their warnings."""
+    tally.videos.append({
+        "path": str(path), "first_frame": base, "last_frame": base + len(res.times) - 1, "seeked": source.seeked,
+    })
+    warnings.extend(res.warnings)
+    tally.matrix, tally.image_size = geo.matrix, (source.width, source.height)
+    tally.measurements += res.measurements
+    tally.frames += len(res.times)
+    fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
+    for kf in res.keyframes:
+        g = base + kf.frame
+        t = table.time_s.get(g) if table is not None else None
+        t = res.times[kf.frame] if t is None else t
+        e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
+        tally.rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
+    prev = None
+    for kf in res.keyframes:
+        if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
+            warnings.append(
+                f"{path.name}: no image motion from {res.times[prev]:.2f} s to {res.times[kf.frame]:.2f} s "
+                "(train standing, or the picture frozen); one key frame per keyframes.max_gap_s"
+            )
+        prev = kf.frame
+    for gap in res.gaps:
+        t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
+        tally.gaps.append({"video": str(path), "start_frame": base + gap.start, "end_frame": base + gap.end,
+                           "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
+        warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
+    if len(res.keyframes) < 2:
+        warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
+
+
+def _report(tally: _Tally, cfg: KeyframesSettings, camera: Any, cam_file: Path | None, seconds: float) -> dict[str, Any]:
+    """keyframes.json."""
+    overlaps = [float(r[6]) for r in tally.rows if r[6]]
+    below = [o for o in overlaps if o < cfg.overlap - 0.10]
+    matrix, image_size = tally.matrix, tally.image_size
+    assert matrix is not None and image_size is not None
+    return {
+        "target_overlap": cfg.overlap,
+        "settings": cfg.model_dump(mode="json"),
+        "undistorted": camera is not None,
+        "camera_source": str(cam_file) if cam_file else None,
+        "camera": {
+            "model": "pinhole" if camera is not None else "raw (distorted)",
+            "width": image_size[0], "height": image_size[1],
+            "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
+        },
+        "frames": tally.frames,
+        "videos": tally.videos,
+        "keyframes": len(tally.rows),
+        "measurements": tally.measurements,
+        "overlap_min": min(overlaps) if overlaps else None,
+        "overlap_median": float(np.median(overlaps)) if overlaps else None,
+        "pairs_below_target_minus_10pct": len(below),
+        "gaps": tally.gaps,
+        "seconds": round(seconds, 3),
+    }
+
+
+def _summary(report: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "frames": report["frames"],
+        "keyframes": report["keyframes"],
+        "target_overlap": report["target_overlap"],
+        "overlap_median": report["overlap_median"],
+        "measurements": report["measurements"],
+        "gaps": len(report["gaps"]),
+        "undistorted": report["undistorted"],
+    }
+
+
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Select the key frames of the project's video(s) and write ``keyframes/``.
 
@@ -473,42 +670,27 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         An overlap target outside (0.5, 0.99).
     """
     cfg = settings.keyframes
-    if not 0.5 < cfg.overlap < 0.99:
-        raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
+    _check_overlap(cfg)
     videos = _videos(project, settings)
     if not videos:
         raise InputError("no video in the project settings", hint="give --video or --campaign to 'railsight init'")
     warnings: list[str] = []
-    cam_file = camera_path(project, settings)
-    camera = None
-    if cam_file is not None:
-        if not cam_file.is_file():
-            raise InputError(f"{cam_file}: no such camera.json", hint="check inputs.camera, or run 'railsight calibrate'")
-        camera = read_camera_json(cam_file).camera
-    else:
-        warnings.append("no camera calibration (calibration/camera.json or inputs.camera): key frames are the raw, distorted frames")
-    table = _read_frames_csv(project.stage_dir("ingest") / "frames.csv")
-    if table is None:
-        warnings.append("no ingest/frames.csv: key frames have no positions, and spacing is predicted from the frames alone")
-
+    camera, cam_file = _load_camera(project, settings, warnings)
+    table = _load_frame_table(project, warnings)
     started = time.time()
     out_dir = project.stage_dir(STAGE.folder)
-    rows: list[list[str]] = []
-    gaps_out: list[dict[str, Any]] = []
-    measurements = 0
-    total_frames = 0
+    tally = _Tally()
     geometries: dict[tuple[int, int], _Geometry] = {}
-    matrix: NDArray[np.float64] | None = None
-    image_size: tuple[int, int] | None = None
+
+    def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
+        geometries[(w, h)] = _build_geometry(camera, w, h, cfg, samples)
+        return geometries[(w, h)]
+
     with atomic_dir(out_dir) as tmp, ThreadPoolExecutor(max_workers=1) as pool:
-        (tmp / "images").mkdir()
-        (tmp / "masks").mkdir()
-        pending: list[Future[None]] = []
-        mask_png: dict[int, bytes] = {}
-        first_frame = 0
+        writer = _KeyWriter(tmp, pool, cfg.jpeg_quality)
         plan, plan_warnings = _plan_ranges(project.stage_dir("ingest"), table, len(videos))
         warnings.extend(plan_warnings)
-        videos_out: list[dict[str, Any]] = []
+        first_frame = 0
         for vi, path in enumerate(videos):
             rng = plan[vi]
             if rng is None:
@@ -519,135 +701,13 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             if rng.start > 0 and table is not None:
                 # frames.csv's times of this video's listed frames, to check the seek by.
                 expect = {g - video_first: t for g, t in table.time_s.items() if table.video.get(g) == vi}
-            written: list[str] = []
-
-            def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
-                g = _build_geometry(camera, w, h, cfg, samples)
-                geometries[(w, h)] = g
-                return g
-
-            def write_key(local: int, frame: Any, geo: _Geometry, first: int = base, written: list[str] = written) -> None:
-                name = f"{first + local:06d}.jpg"
-                written.append(name)
-                key = id(geo)
-                if key not in mask_png:
-                    ok, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
-                    mask_png[key] = buf.tobytes()
-                png = mask_png[key]
-
-                def work() -> None:
-                    # The colour conversion, undistortion and JPEG coding (the
-                    # bulk of a key frame's cost; OpenCV and libswscale release
-                    # the GIL) overlap with decoding and matching.
-                    img = geo.undistort_full(frame.to_ndarray(format="bgr24"))
-                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-                    (tmp / "images" / name).write_bytes(buf.tobytes())
-                    (tmp / "masks" / f"{name}.png").write_bytes(png)
-
-                # Bound the backlog: each queued key frame holds a decoded frame.
-                while len(pending) >= MAX_PENDING_WRITES:
-                    pending.pop(0).result()
-                pending.append(pool.submit(work))
-
-            def select(seek: bool, path: Path = path, rng: _Range = rng, base: int = base, expect: dict[int, float] = expect,
-                       write_key: Any = write_key, geometry_for: Any = geometry_for) -> tuple[_VideoSelection, FrameSource]:
-                source = FrameSource(path, rng.start, rng.stop, expect, seek=seek)
-                if source.seek_warning:
-                    log.warning("%s", source.seek_warning)
-                    warnings.append(source.seek_warning)
-                progress.start(float(max(source.expected_frames, 1)), f"key frames of {path.name}")
-                try:
-                    return _select_in_video(source, base, geometry_for, cfg, table, write_key, progress), source
-                finally:
-                    source.close()
-
-            try:
-                res, source = select(seek=True)
-            except SeekMismatch as exc:
-                # Identity lost inside the range: start this video over from
-                # its start, dropping what the attempt wrote.
-                for fut in pending:
-                    fut.result()
-                pending.clear()
-                for name in written:
-                    (tmp / "images" / name).unlink(missing_ok=True)
-                    (tmp / "masks" / f"{name}.png").unlink(missing_ok=True)
-                written.clear()
-                message = f"{path.name}: {exc} (seeked to frame {rng.start}); decoded from the video's start instead"
-                log.warning("%s", message)
-                warnings.append(message)
-                res, source = select(seek=False)
-            for fut in pending:
-                fut.result()
-            pending.clear()
-            videos_out.append({
-                "path": str(path), "first_frame": base, "last_frame": base + len(res.times) - 1, "seeked": source.seeked,
-            })
-            warnings.extend(res.warnings)
-            geo = geometries[(source.width, source.height)]
-            matrix, image_size = geo.matrix, (source.width, source.height)
-            measurements += res.measurements
-            total_frames += len(res.times)
-            fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
-            for kf in res.keyframes:
-                g = base + kf.frame
-                t = table.time_s.get(g) if table is not None else None
-                t = res.times[kf.frame] if t is None else t
-                e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
-                rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
-            prev = None
-            for kf in res.keyframes:
-                if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
-                    warnings.append(
-                        f"{path.name}: no image motion from {res.times[prev]:.2f} s to {res.times[kf.frame]:.2f} s "
-                        "(train standing, or the picture frozen); one key frame per keyframes.max_gap_s"
-                    )
-                prev = kf.frame
-            for gap in res.gaps:
-                t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
-                gaps_out.append({"video": str(path), "start_frame": base + gap.start, "end_frame": base + gap.end,
-                                 "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
-                warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
-            if len(res.keyframes) < 2:
-                warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
+            res, source = _select_video(path, rng, base, expect, geometry_for, cfg, table, writer, progress, warnings)
+            _add_video(tally, path, base, res, source, geometries[(source.width, source.height)], table, cfg, warnings)
             first_frame = base + len(res.times)
-
-        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, rows), encoding="utf-8")
-        overlaps = [float(r[6]) for r in rows if r[6]]
-        below = [o for o in overlaps if o < cfg.overlap - 0.10]
-        seconds = time.time() - started
-        assert matrix is not None and image_size is not None
-        report = {
-            "target_overlap": cfg.overlap,
-            "settings": cfg.model_dump(mode="json"),
-            "undistorted": camera is not None,
-            "camera_source": str(cam_file) if cam_file else None,
-            "camera": {
-                "model": "pinhole" if camera is not None else "raw (distorted)",
-                "width": image_size[0], "height": image_size[1],
-                "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
-            },
-            "frames": total_frames,
-            "videos": videos_out,
-            "keyframes": len(rows),
-            "measurements": measurements,
-            "overlap_min": min(overlaps) if overlaps else None,
-            "overlap_median": float(np.median(overlaps)) if overlaps else None,
-            "pairs_below_target_minus_10pct": len(below),
-            "gaps": gaps_out,
-            "seconds": round(seconds, 3),
-        }
+        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, tally.rows), encoding="utf-8")
+        report = _report(tally, cfg, camera, cam_file, time.time() - started)
         (tmp / "keyframes.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    summary = {
-        "frames": total_frames,
-        "keyframes": len(rows),
-        "target_overlap": cfg.overlap,
-        "overlap_median": report["overlap_median"],
-        "measurements": measurements,
-        "gaps": len(gaps_out),
-        "undistorted": camera is not None,
-    }
-    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=_summary(report))
 
 
 def _applies(project: Project, settings: Settings) -> str | None:

@@ -23,14 +23,15 @@ Pure: the frames come through a callback; no I/O here.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from railsight.errors import ParameterError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Gap", "KeyFrame", "Measurement", "Selection", "select_keyframes"]
+__all__ = ["Gap", "KeyFrame", "Measurement", "Selection", "predict_step", "select_keyframes"]
 
 
 @dataclass(frozen=True)
@@ -302,3 +303,45 @@ def _next_usable(usable: UsableFn, start: int, stride: int, rel: Callable[[int],
         else:
             lo = mid
     return hi
+
+
+def predict_step(
+    key: int,
+    prev: int | None,
+    initial_step: int,
+    fps: float,
+    speed_mps: Mapping[int, float] | None = None,
+    first_frame: int = 0,
+) -> int:
+    """Frames from key frame ``key`` to the predicted next one.
+
+    Parameters
+    ----------
+    key, prev
+        The current and the previous key frame (None: ``key`` is the first).
+    initial_step
+        The prediction after the first key frame.
+    fps
+        Frame rate of the video.
+    speed_mps
+        Speed by global frame number (frames.csv's), if known: the next key
+        frame is then the same distance ahead as the last spacing, at the
+        speed now; else the last spacing in frames.
+    first_frame
+        Global number of the video's frame 0 (``key`` and ``prev`` count from it).
+
+    Returns
+    -------
+    int
+        At least 1.
+    """
+    if prev is None:
+        return initial_step
+    gap = key - prev
+    if speed_mps:
+        # The same distance as the last spacing, at the speed now.
+        dist = sum(speed_mps.get(first_frame + f, math.nan) for f in range(prev, key)) / max(fps, 1e-6)
+        v = speed_mps.get(first_frame + key, math.nan)
+        if math.isfinite(dist) and math.isfinite(v) and v > 0.05 and dist > 0:
+            return max(1, int(round(dist / (v / fps))))
+    return max(1, gap)

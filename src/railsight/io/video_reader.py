@@ -29,7 +29,7 @@ from datetime import datetime
 from fractions import Fraction
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -239,7 +239,7 @@ def _small_gray(frame: Any, size: tuple[int, int], top: float = 0.0) -> NDArray[
     """
     row, out_row = crop_rows(frame.height, size[1], top)
     if frame.format.name in _LUMA_FIRST:
-        return cv2.resize(luma(frame)[row:], (size[0], size[1] - out_row), interpolation=cv2.INTER_AREA)
+        return cast(NDArray[np.uint8], cv2.resize(luma(frame)[row:], (size[0], size[1] - out_row), interpolation=cv2.INTER_AREA))
     small = frame.reformat(width=size[0], height=size[1], format="gray")
     gray = small.to_ndarray()[out_row:]
     return np.ascontiguousarray(gray[:, : size[0]]) if gray.shape[1] != size[0] else gray
@@ -313,10 +313,10 @@ def iter_frames(
                     ts = float(frame.pts * frame.time_base)
                 if start is None:
                     start = ts
-                gray = None
+                gray: Any = None  # an image, or (gray_lazy) a callable that makes it
                 if size is not None and (want_gray is None or want_gray(index)):
                     if gray_lazy:
-                        gray = partial(_small_gray, frame, size, gray_top)  # type: ignore[assignment]
+                        gray = partial(_small_gray, frame, size, gray_top)
                     else:
                         gray = _small_gray(frame, size, gray_top)
                 yield VideoFrame(index, ts - start, gray)
@@ -688,7 +688,7 @@ def small_luma(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
         small = frame.reformat(w, h, format=frame.format.name, interpolation="AREA")
         plane = small.planes[0]
         return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:h, :w].copy()
-    return cv2.resize(luma(frame), size, interpolation=cv2.INTER_AREA)
+    return cast(NDArray[np.uint8], cv2.resize(luma(frame), size, interpolation=cv2.INTER_AREA))
 
 
 def iter_bgr_frames(path: str | os.PathLike[str]) -> Iterator[tuple[float, NDArray[np.uint8]]]:

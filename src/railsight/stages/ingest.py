@@ -178,6 +178,12 @@ def _write_gpkg(path: Path, gnss: GnssData, track: Track, results: list[_VideoRe
     if ts.size >= 2:
         ae, an, ah = track.smooth.position(ts)
         layers.append(line_layer("antenna_track", [np.column_stack([ae, an, ah])], {"fixes_kept": [int(track.kept.sum())]}))
+    # Per video, the values of its frames with a position.
+    hd: list[FloatArray]
+    sp: list[FloatArray]
+    ce: list[FloatArray]
+    cn: list[FloatArray]
+    ch: list[FloatArray]
     frames, vt, utc, hd, sp, clip, ok, stop, vid, ce, cn, ch = ([] for _ in range(12))
     clip_lines: list[FloatArray] = []
     clip_attr: dict[str, list[Any]] = {k: [] for k in ("clip", "stopped", "first_frame", "last_frame", "speed_mps", "length_m")}
@@ -428,7 +434,24 @@ def _write_outputs(
     project: Project, gnss: GnssData, track: Track, results: list[_VideoResult], lever: LeverArmUsed, warnings: list[str]
 ) -> StageResult:
     """Check the coverage and write ``frames.csv``, ``trajectory.gpkg`` and ``ingest.json``."""
-    forward, right, up = lever.arm
+    total, ok = _check_coverage(gnss, results, warnings)
+    out_dir = project.stage_dir(STAGE.folder)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames_csv = write_text_atomic(out_dir / "frames.csv", _frames_csv(results))
+    gpkg = out_dir / "trajectory.gpkg"
+    _write_gpkg(gpkg, gnss, track, results)
+    report_path = write_json_atomic(out_dir / "ingest.json", _ingest_report(gnss, track, results, lever, total, ok))
+    return StageResult(outputs=[frames_csv, gpkg, report_path], warnings=warnings, summary=_summary(gnss, track, results, lever, total, ok))
+
+
+def _check_coverage(gnss: GnssData, results: list[_VideoResult], warnings: list[str]) -> tuple[int, int]:
+    """Frames in all, and frames the GNSS covers.
+
+    Raises
+    ------
+    InputError
+        The GNSS covers no frame.
+    """
     total = sum(len(r.scan) for r in results)
     ok = sum(int(r.pos.gnss_ok.sum()) for r in results)
     if ok == 0:
@@ -444,37 +467,40 @@ def _write_outputs(
         )
     if ok < total:
         warnings.append(f"GNSS covers {ok} of {total} frames; the others are flagged gnss_ok = false")
+    return total, ok
 
-    out_dir = project.stage_dir(STAGE.folder)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    frames_csv = write_text_atomic(out_dir / "frames.csv", _frames_csv(results))
-    gpkg = out_dir / "trajectory.gpkg"
-    _write_gpkg(gpkg, gnss, track, results)
-    rejected = int((~track.kept).sum())
-    report: dict[str, Any] = {
+
+def _video_entry(r: _VideoResult) -> dict[str, Any]:
+    """One video's entry in ingest.json."""
+    return {
+        "path": str(r.path),
+        "frames": len(r.scan),
+        "first_frame": r.first_frame,
+        "declared_frames": r.scan.info.frame_count,
+        "truncated": r.scan.truncated,
+        "duration_s": float(r.scan.times_s[-1] - r.scan.times_s[0]),
+        "clock_offset_s": r.clock.offset_s,
+        "clock_sigma_s": r.clock.sigma_s,
+        "clock_method": r.clock.method,
+        "clock_source": r.clock.source,
+        "clock_weak": r.clock.weak,
+        "clock_correlation": r.clock.correlation if math.isfinite(r.clock.correlation) else None,
+        "clock_candidates": [c.as_json() for c in r.candidates],
+        "start_utc": _iso(np.array([r.clock.offset_s + r.scan.times_s[0]]))[0],
+        "creation_time": _iso(np.array([r.scan.info.creation_time]))[0] if r.scan.info.creation_time else None,
+        "frames_gnss_ok": int(r.pos.gnss_ok.sum()),
+    }
+
+
+def _ingest_report(
+    gnss: GnssData, track: Track, results: list[_VideoResult], lever: LeverArmUsed, total: int, ok: int
+) -> dict[str, Any]:
+    """ingest.json."""
+    forward, right, up = lever.arm
+    return {
         "crs": gnss.crs,
         "crs_auto": gnss.crs_auto,
-        "videos": [
-            {
-                "path": str(r.path),
-                "frames": len(r.scan),
-                "first_frame": r.first_frame,
-                "declared_frames": r.scan.info.frame_count,
-                "truncated": r.scan.truncated,
-                "duration_s": float(r.scan.times_s[-1] - r.scan.times_s[0]),
-                "clock_offset_s": r.clock.offset_s,
-                "clock_sigma_s": r.clock.sigma_s,
-                "clock_method": r.clock.method,
-                "clock_source": r.clock.source,
-                "clock_weak": r.clock.weak,
-                "clock_correlation": r.clock.correlation if math.isfinite(r.clock.correlation) else None,
-                "clock_candidates": [c.as_json() for c in r.candidates],
-                "start_utc": _iso(np.array([r.clock.offset_s + r.scan.times_s[0]]))[0],
-                "creation_time": _iso(np.array([r.scan.info.creation_time]))[0] if r.scan.info.creation_time else None,
-                "frames_gnss_ok": int(r.pos.gnss_ok.sum()),
-            }
-            for r in results
-        ],
+        "videos": [_video_entry(r) for r in results],
         "gnss": [
             {
                 "path": str(s.path), "kind": s.kind, "fixes": s.fixes, "records": s.records,
@@ -484,7 +510,7 @@ def _write_outputs(
         ],
         "fixes_read": len(gnss),
         "fixes_used": int(track.kept.sum()),
-        "fixes_rejected": rejected,
+        "fixes_rejected": int((~track.kept).sum()),
         "frames": total,
         "frames_gnss_ok": ok,
         "coverage": ok / total,
@@ -495,9 +521,14 @@ def _write_outputs(
             "centre_ahead_of_antenna_m": lever.body_centre_ahead_m,
         },
     }
-    report_path = write_json_atomic(out_dir / "ingest.json", report)
+
+
+def _summary(
+    gnss: GnssData, track: Track, results: list[_VideoResult], lever: LeverArmUsed, total: int, ok: int
+) -> dict[str, Any]:
+    """The stage's summary (the first video's clock)."""
     first = results[0].clock
-    summary = {
+    return {
         "crs": gnss.crs,
         "frames": total,
         "frames_gnss_ok": ok,
@@ -508,9 +539,8 @@ def _write_outputs(
         "clock_source": first.source,
         "lever_arm_source": lever.source,
         "fixes": len(gnss),
-        "fixes_rejected": rejected,
+        "fixes_rejected": int((~track.kept).sum()),
     }
-    return StageResult(outputs=[frames_csv, gpkg, report_path], warnings=warnings, summary=summary)
 
 
 def _applies(project: Project, settings: Settings) -> str | None:

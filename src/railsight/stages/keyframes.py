@@ -71,11 +71,17 @@ from numpy.typing import NDArray
 
 from railsight.config import KeyframesSettings, Settings
 from railsight.core import overlap as ov
-from railsight.core.calibration import UndistortionMaps, undistortion_maps
+from railsight.core.keyframe_geometry import (
+    GeometryParams,
+    KeyframeGeometry,
+    build_geometry,
+    small_size,
+)
 from railsight.core.keyframe_selection import (
     Gap,
     KeyFrame,
     Measurement,
+    predict_step,
     select_keyframes,
 )
 from railsight.errors import InputError, ParameterError
@@ -237,103 +243,6 @@ def _plan_ranges(ingest_dir: Path, table: _FrameTable | None, n_videos: int) -> 
     return plan, warnings
 
 
-# --------------------------------------------------------------------------- geometry
-
-
-@dataclass(eq=False)
-class _Geometry:
-    """Undistortion of one video at match and full size, and the masks."""
-
-    small_size: tuple[int, int]
-    small_maps: UndistortionMaps | None
-    full_maps: UndistortionMaps | None
-    masks: ov.RegionMasks  # at match size, undistorted
-    full_image_mask: NDArray[np.bool_]  # full size, undistorted
-    matrix: NDArray[np.float64]  # pinhole K of the undistorted full-size images
-    full_fixed: tuple[NDArray[np.int16], NDArray[np.uint16]] | None = None  # full_maps in OpenCV's fixed point
-
-    def undistort_full(self, bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        """The full-size undistorted image (black outside the valid field)."""
-        if self.full_fixed is None:
-            return bgr
-        # Fixed-point maps: remap skips converting float coordinates per call.
-        # Pixels outside the field map far outside the frame, so the constant
-        # border paints them black without a separate masking pass.
-        return cv2.remap(bgr, self.full_fixed[0], self.full_fixed[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-
-
-def _small_size(width: int, height: int, match_width: int) -> tuple[int, int]:
-    w = min(match_width, width)
-    h = max(16, int(round(height * w / width)))
-    return w, h
-
-
-def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings, samples: list[NDArray[np.uint8]]) -> _Geometry:
-    sw, sh = _small_size(width, height, cfg.match_width)
-    lit = ov.content_mask(samples, threshold=cfg.black_level, erode_px=1)  # small, distorted
-    if camera is not None:
-        if (camera.width, camera.height) != (width, height):
-            factor = width / camera.width
-            if abs(height - camera.height * factor) > 1.5:
-                raise InputError(
-                    f"camera.json is for {camera.width}x{camera.height} frames but the video is {width}x{height}",
-                    hint="calibrate with photos of the same mode, or give the matching camera.json",
-                )
-            camera = camera.scaled(factor)
-        full = undistortion_maps(camera)
-        factor = sw / width
-        k_small = full.matrix.copy()
-        k_small[0, :] *= factor
-        k_small[1, :] *= sh / height
-        k_small[0, 2] = (full.matrix[0, 2] + 0.5) * factor - 0.5
-        k_small[1, 2] = (full.matrix[1, 2] + 0.5) * (sh / height) - 0.5
-        # Maps from the undistorted small image to the distorted small image.
-        scaled = camera.scaled(sw / width, sh / height)
-        small = undistortion_maps(scaled, new_matrix=k_small, size=(sw, sh))
-        valid_small = cv2.remap(lit.astype(np.uint8), small.map_x, small.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
-        valid_small &= small.valid
-        lit_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
-        valid_full = cv2.remap(lit_full, full.map_x, full.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool) & full.valid
-        matrix = full.matrix
-    else:
-        small = full = None
-        valid_small = lit
-        valid_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
-        matrix = np.array([[float(max(width, height)), 0, (width - 1) / 2], [0, float(max(width, height)), (height - 1) / 2], [0, 0, 1]])
-    # Shrink the valid image a little more at match size: its edge must not make features.
-    kernel = np.ones((5, 5), np.uint8)
-    valid_small = cv2.erode(valid_small.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    if valid_small.mean() < 0.05:
-        raise InputError(
-            "the first frames of the video are (nearly) black: no picture area could be found",
-            hint="trim the video's dark start, or lower keyframes.black_level",
-        )
-    target, offset = valid_small, (0, 0)
-    if camera is not None:
-        # The candidate's picture on a canvas around the undistorted image: the
-        # distorted frame sees past the undistorted rectangle.
-        mx, my = sw // 2, sh // 2
-        k_canvas = k_small.copy()
-        k_canvas[0, 2] += mx
-        k_canvas[1, 2] += my
-        canvas = undistortion_maps(scaled, new_matrix=k_canvas, size=(sw + 2 * mx, sh + 2 * my))
-        target = cv2.remap(lit.astype(np.uint8), canvas.map_x, canvas.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
-        target &= canvas.valid
-        target = cv2.erode(target.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-        offset = (mx, my)
-    masks = ov.region_masks(valid_small, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction, target, offset)
-    full_masks = ov.region_masks(valid_full, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
-    fixed = None
-    if full is not None:
-        outside = -16.0  # farther than the bilinear footprint: exactly the border colour
-        fixed = cv2.convertMaps(
-            np.where(full.valid, full.map_x, outside).astype(np.float32),
-            np.where(full.valid, full.map_y, outside).astype(np.float32),
-            cv2.CV_16SC2,
-        )
-    return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix, fixed)
-
-
 # --------------------------------------------------------------------------- one video
 
 
@@ -361,13 +270,13 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             break
-        samples.append(small_luma(fr, _small_size(source.width, source.height, cfg.match_width)))
+        samples.append(small_luma(fr, small_size(source.width, source.height, cfg.match_width)))
     if len(samples) < MIN_FRAMES:
         raise InputError(
             f"{source.path}: too short ({len(samples)} frame{'s' if len(samples) != 1 else ''}); key frames need at least {MIN_FRAMES}",
             hint="give a longer video",
         )
-    geo: _Geometry = geometry_for(source.width, source.height, samples)
+    geo: KeyframeGeometry = geometry_for(source.width, source.height, samples)
     detector = ov.make_detector(cfg.feature, cfg.max_features)
     region = geo.masks.region
     # The same for every frame: computed once.
@@ -381,9 +290,7 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             return None
-        small = small_luma(fr, geo.small_size)
-        if geo.small_maps is not None:
-            small = cv2.remap(small, geo.small_maps.map_x, geo.small_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
+        small = geo.undistort_small(small_luma(fr, geo.small_size))
         f = ov.detect_features(small, region, detector, cfg.feature, bounds=region_bounds, mask_u8=region_u8)
         feats[i] = f
         return f
@@ -406,17 +313,10 @@ def _select_in_video(
     fps_guess = (len(samples) - 1) / max(1e-6, source.times[len(samples) - 1] - source.times[0]) if len(samples) > 1 else 30.0
     max_step = max(2, int(round(cfg.max_gap_s * fps_guess)))
 
+    speed = table.speed if table is not None else None
+
     def predict(key: int, prev: int | None) -> int:
-        if prev is None:
-            return cfg.initial_step
-        gap = key - prev
-        if table is not None and table.speed:
-            # The same distance as the last spacing, at the speed now.
-            dist = sum(table.speed.get(first_frame + f, math.nan) for f in range(prev, key)) / max(fps_guess, 1e-6)
-            v = table.speed.get(first_frame + key, math.nan)
-            if math.isfinite(dist) and math.isfinite(v) and v > 0.05 and dist > 0:
-                return max(1, int(round(dist / (v / fps_guess))))
-        return max(1, gap)
+        return predict_step(key, prev, cfg.initial_step, fps_guess, speed, first_frame)
 
     done = [0]
     current_key = [0]
@@ -444,6 +344,10 @@ def _select_in_video(
 
 
 # --------------------------------------------------------------------------- the stage
+
+
+def _geometry_params(cfg: KeyframesSettings) -> GeometryParams:
+    return GeometryParams(cfg.match_width, cfg.black_level, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
 
 
 def _videos(project: Project, settings: Settings) -> list[Path]:
@@ -496,7 +400,7 @@ class _KeyWriter:
         self.mask_png: dict[int, bytes] = {}
         self.written: list[str] = []  # names written for the current video
 
-    def write(self, name: str, frame: Any, geo: _Geometry) -> None:
+    def write(self, name: str, frame: Any, geo: KeyframeGeometry) -> None:
         """Queue key frame ``name`` (a PyAV frame) for undistortion and writing."""
         self.written.append(name)
         key = id(geo)
@@ -542,7 +446,7 @@ def _select_video(
     """The key frames of one video's range: entered by a seek, else (identity lost inside it) decoded from its start."""
     writer.written = []
 
-    def write_key(local: int, frame: Any, geo: _Geometry) -> None:
+    def write_key(local: int, frame: Any, geo: KeyframeGeometry) -> None:
         writer.write(f"{base + local:06d}.jpg", frame, geo)
 
     def select(seek: bool) -> tuple[_VideoSelection, FrameSource]:
@@ -584,7 +488,7 @@ class _Tally:
 
 
 def _add_video(
-    tally: _Tally, path: Path, base: int, res: _VideoSelection, source: FrameSource, geo: _Geometry,
+    tally: _Tally, path: Path, base: int, res: _VideoSelection, source: FrameSource, geo: KeyframeGeometry,
     table: _FrameTable | None, cfg: KeyframesSettings, warnings: list[str],
 ) -> None:
     """Add one video's key frames, gaps and figures to ``tally``, with their warnings."""
@@ -680,10 +584,10 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     started = time.time()
     out_dir = project.stage_dir(STAGE.folder)
     tally = _Tally()
-    geometries: dict[tuple[int, int], _Geometry] = {}
+    geometries: dict[tuple[int, int], KeyframeGeometry] = {}
 
-    def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
-        geometries[(w, h)] = _build_geometry(camera, w, h, cfg, samples)
+    def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> KeyframeGeometry:
+        geometries[(w, h)] = build_geometry(camera, w, h, _geometry_params(cfg), samples)
         return geometries[(w, h)]
 
     with atomic_dir(out_dir) as tmp, ThreadPoolExecutor(max_workers=1) as pool:

@@ -290,43 +290,32 @@ def iter_frames(
     InputError
         The file cannot be opened or has no video stream.
     """
-    import av
-
     path = Path(path)
-    container = _open(path)
-    with container:
-        stream = container.streams.video[0]
-        if threads:
-            stream.thread_type = "AUTO"
-        tb = stream.time_base
-        start = float(stream.start_time * tb) if stream.start_time is not None and tb else None
+    source = FrameSource(path, threads=threads, stream_origin=True)
+    try:
         size = None
         if gray_width is not None:
-            size = gray_size(stream.codec_context.width, stream.codec_context.height, gray_width)
+            size = gray_size(source.width, source.height, gray_width)
         index = 0
-        try:
-            for frame in container.decode(stream):
-                if frame.pts is None:
-                    # No timestamp (rare, raw streams): fall back to the best-effort one.
-                    ts = frame.time if frame.time is not None else float("nan")
+        while (frame := source.get(index)) is not None:
+            # Handed out, not held: the consumer keeps what it needs.
+            source.release(index + 1)
+            gray: Any = None  # an image, or (gray_lazy) a callable that makes it
+            if size is not None and (want_gray is None or want_gray(index)):
+                if gray_lazy:
+                    gray = partial(_small_gray, frame, size, gray_top)
                 else:
-                    ts = float(frame.pts * frame.time_base)
-                if start is None:
-                    start = ts
-                gray: Any = None  # an image, or (gray_lazy) a callable that makes it
-                if size is not None and (want_gray is None or want_gray(index)):
-                    if gray_lazy:
-                        gray = partial(_small_gray, frame, size, gray_top)
-                    else:
-                        gray = _small_gray(frame, size, gray_top)
-                yield VideoFrame(index, ts - start, gray)
-                index += 1
-        except (av.FFmpegError, EOFError, OSError) as exc:
-            message = f"{path}: decoding stopped after {index} frames ({exc.__class__.__name__}); the file seems cut off or damaged"
+                    gray = _small_gray(frame, size, gray_top)
+            yield VideoFrame(index, source.times[index], gray)
+            index += 1
+        if source.error_kind is not None:
+            message = f"{path}: decoding stopped after {index} frames ({source.error_kind}); the file seems cut off or damaged"
             if on_error is not None:
                 on_error(message)
             else:
                 log.warning("%s", message)
+    finally:
+        source.close()
 
 
 def scan_video(
@@ -484,6 +473,12 @@ class FrameSource:
     (:attr:`seek_warning` says why); a frame later in the range that does
     not check out raises :class:`SeekMismatch` (the caller starts over
     without seeking).  ``stop`` None: to the end of the video.
+
+    Times count from the first decoded frame, or with ``stream_origin``
+    from the stream's declared start (:func:`iter_frames`, ingest's
+    ``video_time_s``); ``threads`` lets FFmpeg decode with frame and slice
+    threads.  A decoding error ends the range: :attr:`error` says so and
+    :attr:`error_kind` names the exception.
     """
 
     def __init__(
@@ -493,6 +488,8 @@ class FrameSource:
         stop: int | None = None,
         expect_s: dict[int, float] | None = None,
         seek: bool = True,
+        threads: bool = True,
+        stream_origin: bool = False,
     ) -> None:
         self.path = path
         self.start = start
@@ -503,6 +500,9 @@ class FrameSource:
         self._start: float | None = None
         self.ended = False
         self.error: str | None = None
+        self.error_kind: str | None = None  # the exception that stopped decoding
+        self._threads = threads
+        self._stream_origin = stream_origin
         self.released = 0
         self.seeked = False
         self.seek_warning: str | None = None
@@ -529,7 +529,11 @@ class FrameSource:
     def _open(self) -> None:
         self._container = _open(self.path)
         stream = self._container.streams.video[0]
-        stream.thread_type = "AUTO"
+        if self._threads:
+            stream.thread_type = "AUTO"
+        tb = stream.time_base
+        if self._stream_origin and stream.start_time is not None and tb:
+            self._start = float(stream.start_time * tb)
         self._stream = stream
         self.width = int(stream.codec_context.width)
         self.height = int(stream.codec_context.height)
@@ -614,6 +618,7 @@ class FrameSource:
             return False
         except (av.FFmpegError, EOFError, OSError) as exc:
             self.ended = True
+            self.error_kind = exc.__class__.__name__
             self.error = f"{self.path}: decoding stopped after {self.start + len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
             return False
         if self.seeked:

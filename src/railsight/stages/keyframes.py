@@ -61,8 +61,7 @@ import logging
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from fractions import Fraction
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -72,17 +71,24 @@ from numpy.typing import NDArray
 
 from railsight.config import KeyframesSettings, Settings
 from railsight.core import overlap as ov
-from railsight.core.calibration import UndistortionMaps, undistortion_maps
+from railsight.core.keyframe_geometry import (
+    GeometryParams,
+    KeyframeGeometry,
+    build_geometry,
+    small_size,
+)
 from railsight.core.keyframe_selection import (
     Gap,
     KeyFrame,
     Measurement,
+    predict_step,
     select_keyframes,
 )
 from railsight.errors import InputError, ParameterError
 from railsight.io.atomic import atomic_dir
 from railsight.io.camera_json import read_camera_json
 from railsight.io.table import csv_text
+from railsight.io.video_reader import FrameSource, SeekMismatch, small_luma
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project, camera_path
 
@@ -210,351 +216,6 @@ def _plan_ranges(ingest_dir: Path, table: _FrameTable | None, n_videos: int) -> 
     return plan, warnings
 
 
-# --------------------------------------------------------------------------- decoding
-
-
-class _SeekMismatch(Exception):
-    """A frame decoded after a seek is not the frame its number says (variable frame rate, bad index)."""
-
-
-class _FrameSource:
-    """Decoding of one video's frames ``[start, stop]`` with a window of held frames.
-
-    Frames are numbered from ``start`` (index 0 is the video's frame
-    ``start``).  Frames ``[released, decoded)`` are held as PyAV frames (no
-    conversion); :meth:`get` decodes forward to a frame, :meth:`release`
-    forgets the frames below one.  Asking for a released frame is a bug.
-
-    With ``start > 0`` and ``seek``, the video is entered at the key frame at
-    or before ``start`` and each decoded frame is identified by its
-    timestamp (constant frame rate); the frame ``start`` must also lie
-    within half a frame of its ``expect_s`` time (frames.csv).  When that
-    does not check out the video is decoded from its start instead
-    (:attr:`seek_warning` says why); a frame later in the range that does
-    not check out raises :class:`_SeekMismatch` (the caller starts over
-    without seeking).  ``stop`` None: to the end of the video.
-    """
-
-    def __init__(
-        self,
-        path: Path,
-        start: int = 0,
-        stop: int | None = None,
-        expect_s: dict[int, float] | None = None,
-        seek: bool = True,
-    ) -> None:
-        if not path.is_file():
-            raise InputError(f"{path}: no such video file", hint="check inputs.video in railsight.yaml")
-        self.path = path
-        self.start = start
-        self._limit = None if stop is None else max(0, stop - start + 1)
-        self._expect = expect_s or {}
-        self._held: dict[int, Any] = {}
-        self.times: list[float] = []
-        self._start: float | None = None
-        self.ended = False
-        self.error: str | None = None
-        self.released = 0
-        self.seeked = False
-        self.seek_warning: str | None = None
-        self._skip = 0
-        # Set by a seek that checks out: frame numbers from timestamps.
-        self._fps = Fraction(1)
-        self._tb = Fraction(1)
-        self._start_pts = 0
-        self._next = 0
-        self._open()
-        if start > 0 and seek:
-            reason = self._seek()
-            if reason is not None:
-                self.seek_warning = (
-                    f"{path.name}: seeking to frame {start} did not check out ({reason}); decoded from the video's start instead"
-                )
-                self._container.close()
-                self._open()
-                self._held.clear()
-                self.times.clear()
-        if start > 0 and not self.seeked:
-            self._skip = start
-
-    def _open(self) -> None:
-        import av
-
-        try:
-            self._container = av.open(str(self.path), metadata_errors="replace")
-        except (av.FFmpegError, OSError, ValueError) as exc:
-            raise InputError(f"{self.path}: cannot open the video ({exc.__class__.__name__})", hint="check the file plays") from None
-        if not self._container.streams.video:
-            self._container.close()
-            raise InputError(f"{self.path}: has no video stream", hint="give the camera's MP4 file")
-        stream = self._container.streams.video[0]
-        stream.thread_type = "AUTO"
-        self._stream = stream
-        self.width = int(stream.codec_context.width)
-        self.height = int(stream.codec_context.height)
-        self.frame_count = int(stream.frames or 0)
-        self._iter = self._container.decode(stream)
-
-    @property
-    def expected_frames(self) -> int:
-        """Frames the range should hold (the declared count less ``start`` when open-ended)."""
-        if self._limit is not None:
-            return self._limit
-        return max(0, self.frame_count - self.start)
-
-    def _seek(self) -> str | None:
-        """Enter the video at frame ``start`` by a seek; None when it checked out, else why not."""
-        import av
-
-        from railsight.io.video_reader import pts_frame_index, seek_before_frame, stream_frame_rate
-
-        stream = self._stream
-        fps = stream_frame_rate(stream)
-        if fps is None or stream.time_base is None:
-            return "the stream declares no frame rate"
-        if self.start not in self._expect:
-            return f"frames.csv gives no video_time_s for frame {self.start}"
-        self._fps, self._tb = fps, Fraction(stream.time_base)
-        self._start_pts = int(stream.start_time or 0)
-        back = 0
-        # A demuxer's index may place the key frame found after the wanted
-        # frame (B-frame delay); step back further and try again.
-        for _ in range(4):
-            try:
-                seek_before_frame(self._container, stream, self.start - back, fps)
-                self._iter = self._container.decode(stream)
-                prev: int | None = None
-                for frame in self._iter:
-                    if frame.pts is None:
-                        return "a frame without a timestamp"
-                    idx = pts_frame_index(frame.pts, self._start_pts, self._tb, fps)
-                    if prev is not None and idx != prev + 1:
-                        return f"frame numbers from timestamps jump from {prev} to {idx}: not a constant frame rate"
-                    if prev is None and idx > self.start:
-                        break
-                    prev = idx
-                    if idx == self.start:
-                        t = float((frame.pts - self._start_pts) * self._tb)
-                        want = self._expect[self.start]
-                        if abs(t - want) > 0.5 / float(fps):
-                            return f"it is at {t:.4f} s in the video, frames.csv says {want:.4f} s"
-                        self.seeked = True
-                        self._next = idx
-                        self._record(frame, t)
-                        return None
-                else:
-                    return "the video ended before the frame"
-            except (av.FFmpegError, EOFError, OSError) as exc:
-                return f"{exc.__class__.__name__} while seeking"
-            back = max(2 * back, int(round(float(fps))))
-        return "every seek landed after the frame"
-
-    def _record(self, frame: Any, t: float) -> None:
-        index = len(self.times)
-        self.times.append(t)
-        if index >= self.released:
-            self._held[index] = frame
-
-    def _decode_one(self) -> bool:
-        import av
-
-        if self.ended:
-            return False
-        if self._limit is not None and len(self.times) >= self._limit:
-            self.ended = True
-            return False
-        try:
-            frame = next(self._iter)
-            while self._skip > 0:
-                # Sequential decoding into a range: frames before it are dropped.
-                self._note_start(frame)
-                self._skip -= 1
-                frame = next(self._iter)
-        except StopIteration:
-            self.ended = True
-            return False
-        except (av.FFmpegError, EOFError, OSError) as exc:
-            self.ended = True
-            self.error = f"{self.path}: decoding stopped after {self.start + len(self.times)} frames ({exc.__class__.__name__}); the file seems cut off"
-            return False
-        if self.seeked:
-            self._next += 1
-            from railsight.io.video_reader import pts_frame_index
-
-            idx = None if frame.pts is None else pts_frame_index(frame.pts, self._start_pts, self._tb, self._fps)
-            if idx != self._next:
-                raise _SeekMismatch(f"frame {self._next} after the seek has the timestamp of frame {idx}")
-            t = float((frame.pts - self._start_pts) * self._tb)
-            want = self._expect.get(idx)
-            if want is not None and abs(t - want) > 0.5 / float(self._fps):
-                raise _SeekMismatch(f"frame {idx} is at {t:.4f} s in the video, frames.csv says {want:.4f} s")
-            self._record(frame, t)
-            return True
-        self._note_start(frame)
-        assert self._start is not None
-        self._record(frame, self._ts(frame) - self._start)
-        return True
-
-    @staticmethod
-    def _ts(frame: Any) -> float:
-        return float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time or 0.0)
-
-    def _note_start(self, frame: Any) -> None:
-        # Times count from the first decoded frame of the video (as ingest's).
-        if self._start is None:
-            self._start = self._ts(frame)
-
-    def get(self, index: int) -> Any | None:
-        """The PyAV frame ``index`` (None past the end)."""
-        if index < self.released:
-            raise RuntimeError(f"frame {index} was released")
-        while len(self.times) <= index:
-            if not self._decode_one():
-                return None
-        return self._held[index]
-
-    def release(self, below: int) -> None:
-        """Forget frames below ``below``."""
-        for i in range(self.released, min(below, len(self.times))):
-            self._held.pop(i, None)
-        self.released = max(self.released, below)
-
-    def drain(self) -> None:
-        """Decode to the end of the range (for the frame count and times) without holding anything."""
-        self.release(1 << 62)
-        while self._decode_one():
-            pass
-
-    def close(self) -> None:
-        self._held.clear()
-        self._container.close()
-
-
-#: Pixel formats whose first plane is the 8-bit luma.
-_PLANAR_LUMA = frozenset(("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"))
-
-
-def _luma(frame: Any) -> NDArray[np.uint8]:
-    """The full-size gray (luma) image of a PyAV frame, without a colour conversion where possible."""
-    if frame.format.name in _PLANAR_LUMA:
-        plane = frame.planes[0]
-        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
-    return frame.to_ndarray(format="gray")
-
-
-def _small_luma(frame: Any, size: tuple[int, int]) -> NDArray[np.uint8]:
-    """The luma of a PyAV frame area-downscaled to ``size`` (``(width, height)``).
-
-    libswscale scales in the frame's own pixel format (no range or colour
-    conversion, so the values are the luma's, as :func:`_luma` gives) and
-    reads the 1080p plane about five times faster than ``cv2.resize``
-    (INTER_AREA) on it; the two agree to one grey level.
-    """
-    w, h = size
-    if frame.format.name in _PLANAR_LUMA:
-        small = frame.reformat(w, h, format=frame.format.name, interpolation="AREA")
-        plane = small.planes[0]
-        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:h, :w].copy()
-    return cv2.resize(_luma(frame), size, interpolation=cv2.INTER_AREA)
-
-
-# --------------------------------------------------------------------------- geometry
-
-
-@dataclass(eq=False)
-class _Geometry:
-    """Undistortion of one video at match and full size, and the masks."""
-
-    small_size: tuple[int, int]
-    small_maps: UndistortionMaps | None
-    full_maps: UndistortionMaps | None
-    masks: ov.RegionMasks  # at match size, undistorted
-    full_image_mask: NDArray[np.bool_]  # full size, undistorted
-    matrix: NDArray[np.float64]  # pinhole K of the undistorted full-size images
-    full_fixed: tuple[NDArray[np.int16], NDArray[np.uint16]] | None = None  # full_maps in OpenCV's fixed point
-
-    def undistort_full(self, bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        """The full-size undistorted image (black outside the valid field)."""
-        if self.full_fixed is None:
-            return bgr
-        # Fixed-point maps: remap skips converting float coordinates per call.
-        # Pixels outside the field map far outside the frame, so the constant
-        # border paints them black without a separate masking pass.
-        return cv2.remap(bgr, self.full_fixed[0], self.full_fixed[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-
-
-def _small_size(width: int, height: int, match_width: int) -> tuple[int, int]:
-    w = min(match_width, width)
-    h = max(16, int(round(height * w / width)))
-    return w, h
-
-
-def _build_geometry(camera: Any, width: int, height: int, cfg: KeyframesSettings, samples: list[NDArray[np.uint8]]) -> _Geometry:
-    sw, sh = _small_size(width, height, cfg.match_width)
-    lit = ov.content_mask(samples, threshold=cfg.black_level, erode_px=1)  # small, distorted
-    if camera is not None:
-        if (camera.width, camera.height) != (width, height):
-            factor = width / camera.width
-            if abs(height - camera.height * factor) > 1.5:
-                raise InputError(
-                    f"camera.json is for {camera.width}x{camera.height} frames but the video is {width}x{height}",
-                    hint="calibrate with photos of the same mode, or give the matching camera.json",
-                )
-            camera = camera.scaled(factor)
-        full = undistortion_maps(camera)
-        factor = sw / width
-        k_small = full.matrix.copy()
-        k_small[0, :] *= factor
-        k_small[1, :] *= sh / height
-        k_small[0, 2] = (full.matrix[0, 2] + 0.5) * factor - 0.5
-        k_small[1, 2] = (full.matrix[1, 2] + 0.5) * (sh / height) - 0.5
-        # Maps from the undistorted small image to the distorted small image.
-        scaled = camera.scaled(sw / width, sh / height)
-        small = undistortion_maps(scaled, new_matrix=k_small, size=(sw, sh))
-        valid_small = cv2.remap(lit.astype(np.uint8), small.map_x, small.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
-        valid_small &= small.valid
-        lit_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
-        valid_full = cv2.remap(lit_full, full.map_x, full.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool) & full.valid
-        matrix = full.matrix
-    else:
-        small = full = None
-        valid_small = lit
-        valid_full = cv2.resize(lit.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
-        matrix = np.array([[float(max(width, height)), 0, (width - 1) / 2], [0, float(max(width, height)), (height - 1) / 2], [0, 0, 1]])
-    # Shrink the valid image a little more at match size: its edge must not make features.
-    kernel = np.ones((5, 5), np.uint8)
-    valid_small = cv2.erode(valid_small.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    if valid_small.mean() < 0.05:
-        raise InputError(
-            "the first frames of the video are (nearly) black: no picture area could be found",
-            hint="trim the video's dark start, or lower keyframes.black_level",
-        )
-    target, offset = valid_small, (0, 0)
-    if camera is not None:
-        # The candidate's picture on a canvas around the undistorted image: the
-        # distorted frame sees past the undistorted rectangle.
-        mx, my = sw // 2, sh // 2
-        k_canvas = k_small.copy()
-        k_canvas[0, 2] += mx
-        k_canvas[1, 2] += my
-        canvas = undistortion_maps(scaled, new_matrix=k_canvas, size=(sw + 2 * mx, sh + 2 * my))
-        target = cv2.remap(lit.astype(np.uint8), canvas.map_x, canvas.map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
-        target &= canvas.valid
-        target = cv2.erode(target.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-        offset = (mx, my)
-    masks = ov.region_masks(valid_small, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction, target, offset)
-    full_masks = ov.region_masks(valid_full, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
-    fixed = None
-    if full is not None:
-        outside = -16.0  # farther than the bilinear footprint: exactly the border colour
-        fixed = cv2.convertMaps(
-            np.where(full.valid, full.map_x, outside).astype(np.float32),
-            np.where(full.valid, full.map_y, outside).astype(np.float32),
-            cv2.CV_16SC2,
-        )
-    return _Geometry((sw, sh), small, full, masks, full_masks.image, matrix, fixed)
-
-
 # --------------------------------------------------------------------------- one video
 
 
@@ -568,7 +229,7 @@ class _VideoSelection:
 
 
 def _select_in_video(
-    source: _FrameSource,
+    source: FrameSource,
     first_frame: int,
     geometry_for: Any,
     cfg: KeyframesSettings,
@@ -582,13 +243,13 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             break
-        samples.append(_small_luma(fr, _small_size(source.width, source.height, cfg.match_width)))
+        samples.append(small_luma(fr, small_size(source.width, source.height, cfg.match_width)))
     if len(samples) < MIN_FRAMES:
         raise InputError(
             f"{source.path}: too short ({len(samples)} frame{'s' if len(samples) != 1 else ''}); key frames need at least {MIN_FRAMES}",
             hint="give a longer video",
         )
-    geo: _Geometry = geometry_for(source.width, source.height, samples)
+    geo: KeyframeGeometry = geometry_for(source.width, source.height, samples)
     detector = ov.make_detector(cfg.feature, cfg.max_features)
     region = geo.masks.region
     # The same for every frame: computed once.
@@ -602,9 +263,7 @@ def _select_in_video(
         fr = source.get(i)
         if fr is None:
             return None
-        small = _small_luma(fr, geo.small_size)
-        if geo.small_maps is not None:
-            small = cv2.remap(small, geo.small_maps.map_x, geo.small_maps.map_y, cv2.INTER_LINEAR, borderValue=0)
+        small = geo.undistort_small(small_luma(fr, geo.small_size))
         f = ov.detect_features(small, region, detector, cfg.feature, bounds=region_bounds, mask_u8=region_u8)
         feats[i] = f
         return f
@@ -627,17 +286,10 @@ def _select_in_video(
     fps_guess = (len(samples) - 1) / max(1e-6, source.times[len(samples) - 1] - source.times[0]) if len(samples) > 1 else 30.0
     max_step = max(2, int(round(cfg.max_gap_s * fps_guess)))
 
+    speed = table.speed if table is not None else None
+
     def predict(key: int, prev: int | None) -> int:
-        if prev is None:
-            return cfg.initial_step
-        gap = key - prev
-        if table is not None and table.speed:
-            # The same distance as the last spacing, at the speed now.
-            dist = sum(table.speed.get(first_frame + f, math.nan) for f in range(prev, key)) / max(fps_guess, 1e-6)
-            v = table.speed.get(first_frame + key, math.nan)
-            if math.isfinite(dist) and math.isfinite(v) and v > 0.05 and dist > 0:
-                return max(1, int(round(dist / (v / fps_guess))))
-        return max(1, gap)
+        return predict_step(key, prev, cfg.initial_step, fps_guess, speed, first_frame)
 
     done = [0]
     current_key = [0]
@@ -667,6 +319,10 @@ def _select_in_video(
 # --------------------------------------------------------------------------- the stage
 
 
+def _geometry_params(cfg: KeyframesSettings) -> GeometryParams:
+    return GeometryParams(cfg.match_width, cfg.black_level, cfg.sky_fraction, cfg.ground_top, cfg.hood_fraction)
+
+
 def _videos(project: Project, settings: Settings) -> list[Path]:
     return [project.resolve(p) for p in settings.inputs.video]
 
@@ -683,6 +339,203 @@ def _fmt(value: float | None, digits: int) -> str:
     return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _check_overlap(cfg: KeyframesSettings) -> None:
+    if not 0.5 < cfg.overlap < 0.99:
+        raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
+
+
+def _load_camera(project: Project, settings: Settings, warnings: list[str]) -> tuple[Any, Path | None]:
+    """The lens to undistort with and its file (None, None: the raw frames, with a warning)."""
+    cam_file = camera_path(project, settings)
+    if cam_file is None:
+        warnings.append("no camera calibration (calibration/camera.json or inputs.camera): key frames are the raw, distorted frames")
+        return None, None
+    if not cam_file.is_file():
+        raise InputError(f"{cam_file}: no such camera.json", hint="check inputs.camera, or run 'railsight calibrate'")
+    return read_camera_json(cam_file).camera, cam_file
+
+
+def _load_frame_table(project: Project, warnings: list[str]) -> _FrameTable | None:
+    table = _read_frames_csv(project.stage_dir("ingest") / "frames.csv")
+    if table is None:
+        warnings.append("no ingest/frames.csv: key frames have no positions, and spacing is predicted from the frames alone")
+    return table
+
+
+class _KeyWriter:
+    """Writes the key frames' images and masks in a worker thread (at most ``MAX_PENDING_WRITES`` queued)."""
+
+    def __init__(self, folder: Path, pool: ThreadPoolExecutor, jpeg_quality: int) -> None:
+        self.folder, self.pool, self.jpeg_quality = folder, pool, jpeg_quality
+        (folder / "images").mkdir()
+        (folder / "masks").mkdir()
+        self.pending: list[Future[None]] = []
+        self.mask_png: dict[int, bytes] = {}
+        self.written: list[str] = []  # names written for the current video
+
+    def write(self, name: str, frame: Any, geo: KeyframeGeometry) -> None:
+        """Queue key frame ``name`` (a PyAV frame) for undistortion and writing."""
+        self.written.append(name)
+        key = id(geo)
+        if key not in self.mask_png:
+            _, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
+            self.mask_png[key] = buf.tobytes()
+        png = self.mask_png[key]
+        folder, quality = self.folder, self.jpeg_quality
+
+        def work() -> None:
+            # The colour conversion, undistortion and JPEG coding (the
+            # bulk of a key frame's cost; OpenCV and libswscale release
+            # the GIL) overlap with decoding and matching.
+            img = geo.undistort_full(frame.to_ndarray(format="bgr24"))
+            _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            (folder / "images" / name).write_bytes(buf.tobytes())
+            (folder / "masks" / f"{name}.png").write_bytes(png)
+
+        # Bound the backlog: each queued key frame holds a decoded frame.
+        while len(self.pending) >= MAX_PENDING_WRITES:
+            self.pending.pop(0).result()
+        self.pending.append(self.pool.submit(work))
+
+    def wait(self) -> None:
+        """Wait for every queued write."""
+        for fut in self.pending:
+            fut.result()
+        self.pending.clear()
+
+    def discard(self) -> None:
+        """Wait for the queued writes, then delete what the current video wrote."""
+        self.wait()
+        for name in self.written:
+            (self.folder / "images" / name).unlink(missing_ok=True)
+            (self.folder / "masks" / f"{name}.png").unlink(missing_ok=True)
+        self.written.clear()
+
+
+def _select_video(
+    path: Path, rng: _Range, base: int, expect: dict[int, float], geometry_for: Any, cfg: KeyframesSettings,
+    table: _FrameTable | None, writer: _KeyWriter, progress: Progress, warnings: list[str],
+) -> tuple[_VideoSelection, FrameSource]:
+    """The key frames of one video's range: entered by a seek, else (identity lost inside it) decoded from its start."""
+    writer.written = []
+
+    def write_key(local: int, frame: Any, geo: KeyframeGeometry) -> None:
+        writer.write(f"{base + local:06d}.jpg", frame, geo)
+
+    def select(seek: bool) -> tuple[_VideoSelection, FrameSource]:
+        source = FrameSource(path, rng.start, rng.stop, expect, seek=seek)
+        if source.seek_warning:
+            log.warning("%s", source.seek_warning)
+            warnings.append(source.seek_warning)
+        progress.start(float(max(source.expected_frames, 1)), f"key frames of {path.name}")
+        try:
+            return _select_in_video(source, base, geometry_for, cfg, table, write_key, progress), source
+        finally:
+            source.close()
+
+    try:
+        res, source = select(seek=True)
+    except SeekMismatch as exc:
+        # Identity lost inside the range: start this video over from
+        # its start, dropping what the attempt wrote.
+        writer.discard()
+        message = f"{path.name}: {exc} (seeked to frame {rng.start}); decoded from the video's start instead"
+        log.warning("%s", message)
+        warnings.append(message)
+        res, source = select(seek=False)
+    writer.wait()
+    return res, source
+
+
+@dataclass
+class _Tally:
+    """What the videos' selections add up to (keyframes.csv's rows and keyframes.json's figures)."""
+
+    rows: list[list[str]] = field(default_factory=list)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    videos: list[dict[str, Any]] = field(default_factory=list)
+    measurements: int = 0
+    frames: int = 0
+    matrix: NDArray[np.float64] | None = None
+    image_size: tuple[int, int] | None = None
+
+
+def _add_video(
+    tally: _Tally, path: Path, base: int, res: _VideoSelection, source: FrameSource, geo: KeyframeGeometry,
+    table: _FrameTable | None, cfg: KeyframesSettings, warnings: list[str],
+) -> None:
+    """Add one video's key frames, gaps and figures to ``tally``, with their warnings."""
+    tally.videos.append({
+        "path": str(path), "first_frame": base, "last_frame": base + len(res.times) - 1, "seeked": source.seeked,
+    })
+    warnings.extend(res.warnings)
+    tally.matrix, tally.image_size = geo.matrix, (source.width, source.height)
+    tally.measurements += res.measurements
+    tally.frames += len(res.times)
+    fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
+    for kf in res.keyframes:
+        g = base + kf.frame
+        t = table.time_s.get(g) if table is not None else None
+        t = res.times[kf.frame] if t is None else t
+        e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
+        tally.rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
+    prev = None
+    for kf in res.keyframes:
+        if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
+            warnings.append(
+                f"{path.name}: no image motion from {res.times[prev]:.2f} s to {res.times[kf.frame]:.2f} s "
+                "(train standing, or the picture frozen); one key frame per keyframes.max_gap_s"
+            )
+        prev = kf.frame
+    for gap in res.gaps:
+        t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
+        tally.gaps.append({"video": str(path), "start_frame": base + gap.start, "end_frame": base + gap.end,
+                           "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
+        warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
+    if len(res.keyframes) < 2:
+        warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
+
+
+def _report(tally: _Tally, cfg: KeyframesSettings, camera: Any, cam_file: Path | None, seconds: float) -> dict[str, Any]:
+    """keyframes.json."""
+    overlaps = [float(r[6]) for r in tally.rows if r[6]]
+    below = [o for o in overlaps if o < cfg.overlap - 0.10]
+    matrix, image_size = tally.matrix, tally.image_size
+    assert matrix is not None and image_size is not None
+    return {
+        "target_overlap": cfg.overlap,
+        "settings": cfg.model_dump(mode="json"),
+        "undistorted": camera is not None,
+        "camera_source": str(cam_file) if cam_file else None,
+        "camera": {
+            "model": "pinhole" if camera is not None else "raw (distorted)",
+            "width": image_size[0], "height": image_size[1],
+            "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
+        },
+        "frames": tally.frames,
+        "videos": tally.videos,
+        "keyframes": len(tally.rows),
+        "measurements": tally.measurements,
+        "overlap_min": min(overlaps) if overlaps else None,
+        "overlap_median": float(np.median(overlaps)) if overlaps else None,
+        "pairs_below_target_minus_10pct": len(below),
+        "gaps": tally.gaps,
+        "seconds": round(seconds, 3),
+    }
+
+
+def _summary(report: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "frames": report["frames"],
+        "keyframes": report["keyframes"],
+        "target_overlap": report["target_overlap"],
+        "overlap_median": report["overlap_median"],
+        "measurements": report["measurements"],
+        "gaps": len(report["gaps"]),
+        "undistorted": report["undistorted"],
+    }
+
+
 def run(project: Project, settings: Settings, progress: Progress) -> StageResult:
     """Select the key frames of the project's video(s) and write ``keyframes/``.
 
@@ -694,42 +547,27 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
         An overlap target outside (0.5, 0.99).
     """
     cfg = settings.keyframes
-    if not 0.5 < cfg.overlap < 0.99:
-        raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
+    _check_overlap(cfg)
     videos = _videos(project, settings)
     if not videos:
         raise InputError("no video in the project settings", hint="give --video or --campaign to 'railsight init'")
     warnings: list[str] = []
-    cam_file = camera_path(project, settings)
-    camera = None
-    if cam_file is not None:
-        if not cam_file.is_file():
-            raise InputError(f"{cam_file}: no such camera.json", hint="check inputs.camera, or run 'railsight calibrate'")
-        camera = read_camera_json(cam_file).camera
-    else:
-        warnings.append("no camera calibration (calibration/camera.json or inputs.camera): key frames are the raw, distorted frames")
-    table = _read_frames_csv(project.stage_dir("ingest") / "frames.csv")
-    if table is None:
-        warnings.append("no ingest/frames.csv: key frames have no positions, and spacing is predicted from the frames alone")
-
+    camera, cam_file = _load_camera(project, settings, warnings)
+    table = _load_frame_table(project, warnings)
     started = time.time()
     out_dir = project.stage_dir(STAGE.folder)
-    rows: list[list[str]] = []
-    gaps_out: list[dict[str, Any]] = []
-    measurements = 0
-    total_frames = 0
-    geometries: dict[tuple[int, int], _Geometry] = {}
-    matrix: NDArray[np.float64] | None = None
-    image_size: tuple[int, int] | None = None
+    tally = _Tally()
+    geometries: dict[tuple[int, int], KeyframeGeometry] = {}
+
+    def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> KeyframeGeometry:
+        geometries[(w, h)] = build_geometry(camera, w, h, _geometry_params(cfg), samples)
+        return geometries[(w, h)]
+
     with atomic_dir(out_dir) as tmp, ThreadPoolExecutor(max_workers=1) as pool:
-        (tmp / "images").mkdir()
-        (tmp / "masks").mkdir()
-        pending: list[Future[None]] = []
-        mask_png: dict[int, bytes] = {}
-        first_frame = 0
+        writer = _KeyWriter(tmp, pool, cfg.jpeg_quality)
         plan, plan_warnings = _plan_ranges(project.stage_dir("ingest"), table, len(videos))
         warnings.extend(plan_warnings)
-        videos_out: list[dict[str, Any]] = []
+        first_frame = 0
         for vi, path in enumerate(videos):
             rng = plan[vi]
             if rng is None:
@@ -740,135 +578,13 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             if rng.start > 0 and table is not None:
                 # frames.csv's times of this video's listed frames, to check the seek by.
                 expect = {g - video_first: t for g, t in table.time_s.items() if table.video.get(g) == vi}
-            written: list[str] = []
-
-            def geometry_for(w: int, h: int, samples: list[NDArray[np.uint8]]) -> _Geometry:
-                g = _build_geometry(camera, w, h, cfg, samples)
-                geometries[(w, h)] = g
-                return g
-
-            def write_key(local: int, frame: Any, geo: _Geometry, first: int = base, written: list[str] = written) -> None:
-                name = f"{first + local:06d}.jpg"
-                written.append(name)
-                key = id(geo)
-                if key not in mask_png:
-                    ok, buf = cv2.imencode(".png", geo.full_image_mask.astype(np.uint8) * 255)
-                    mask_png[key] = buf.tobytes()
-                png = mask_png[key]
-
-                def work() -> None:
-                    # The colour conversion, undistortion and JPEG coding (the
-                    # bulk of a key frame's cost; OpenCV and libswscale release
-                    # the GIL) overlap with decoding and matching.
-                    img = geo.undistort_full(frame.to_ndarray(format="bgr24"))
-                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-                    (tmp / "images" / name).write_bytes(buf.tobytes())
-                    (tmp / "masks" / f"{name}.png").write_bytes(png)
-
-                # Bound the backlog: each queued key frame holds a decoded frame.
-                while len(pending) >= MAX_PENDING_WRITES:
-                    pending.pop(0).result()
-                pending.append(pool.submit(work))
-
-            def select(seek: bool, path: Path = path, rng: _Range = rng, base: int = base, expect: dict[int, float] = expect,
-                       write_key: Any = write_key, geometry_for: Any = geometry_for) -> tuple[_VideoSelection, _FrameSource]:
-                source = _FrameSource(path, rng.start, rng.stop, expect, seek=seek)
-                if source.seek_warning:
-                    log.warning("%s", source.seek_warning)
-                    warnings.append(source.seek_warning)
-                progress.start(float(max(source.expected_frames, 1)), f"key frames of {path.name}")
-                try:
-                    return _select_in_video(source, base, geometry_for, cfg, table, write_key, progress), source
-                finally:
-                    source.close()
-
-            try:
-                res, source = select(seek=True)
-            except _SeekMismatch as exc:
-                # Identity lost inside the range: start this video over from
-                # its start, dropping what the attempt wrote.
-                for fut in pending:
-                    fut.result()
-                pending.clear()
-                for name in written:
-                    (tmp / "images" / name).unlink(missing_ok=True)
-                    (tmp / "masks" / f"{name}.png").unlink(missing_ok=True)
-                written.clear()
-                message = f"{path.name}: {exc} (seeked to frame {rng.start}); decoded from the video's start instead"
-                log.warning("%s", message)
-                warnings.append(message)
-                res, source = select(seek=False)
-            for fut in pending:
-                fut.result()
-            pending.clear()
-            videos_out.append({
-                "path": str(path), "first_frame": base, "last_frame": base + len(res.times) - 1, "seeked": source.seeked,
-            })
-            warnings.extend(res.warnings)
-            geo = geometries[(source.width, source.height)]
-            matrix, image_size = geo.matrix, (source.width, source.height)
-            measurements += res.measurements
-            total_frames += len(res.times)
-            fps = (len(res.times) - 1) / max(1e-9, res.times[-1] - res.times[0]) if len(res.times) > 1 else 30.0
-            for kf in res.keyframes:
-                g = base + kf.frame
-                t = table.time_s.get(g) if table is not None else None
-                t = res.times[kf.frame] if t is None else t
-                e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
-                rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
-            prev = None
-            for kf in res.keyframes:
-                if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
-                    warnings.append(
-                        f"{path.name}: no image motion from {res.times[prev]:.2f} s to {res.times[kf.frame]:.2f} s "
-                        "(train standing, or the picture frozen); one key frame per keyframes.max_gap_s"
-                    )
-                prev = kf.frame
-            for gap in res.gaps:
-                t0, t1 = res.times[min(gap.start, len(res.times) - 1)], res.times[min(gap.end, len(res.times) - 1)]
-                gaps_out.append({"video": str(path), "start_frame": base + gap.start, "end_frame": base + gap.end,
-                                 "start_s": round(t0, 4), "end_s": round(t1, 4), "reason": gap.reason})
-                warnings.append(f"{path.name}: {gap.reason} from {t0:.2f} s to {t1:.2f} s; the selection goes on after it")
-            if len(res.keyframes) < 2:
-                warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
+            res, source = _select_video(path, rng, base, expect, geometry_for, cfg, table, writer, progress, warnings)
+            _add_video(tally, path, base, res, source, geometries[(source.width, source.height)], table, cfg, warnings)
             first_frame = base + len(res.times)
-
-        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, rows), encoding="utf-8")
-        overlaps = [float(r[6]) for r in rows if r[6]]
-        below = [o for o in overlaps if o < cfg.overlap - 0.10]
-        seconds = time.time() - started
-        assert matrix is not None and image_size is not None
-        report = {
-            "target_overlap": cfg.overlap,
-            "settings": cfg.model_dump(mode="json"),
-            "undistorted": camera is not None,
-            "camera_source": str(cam_file) if cam_file else None,
-            "camera": {
-                "model": "pinhole" if camera is not None else "raw (distorted)",
-                "width": image_size[0], "height": image_size[1],
-                "fx": float(matrix[0, 0]), "fy": float(matrix[1, 1]), "cx": float(matrix[0, 2]), "cy": float(matrix[1, 2]),
-            },
-            "frames": total_frames,
-            "videos": videos_out,
-            "keyframes": len(rows),
-            "measurements": measurements,
-            "overlap_min": min(overlaps) if overlaps else None,
-            "overlap_median": float(np.median(overlaps)) if overlaps else None,
-            "pairs_below_target_minus_10pct": len(below),
-            "gaps": gaps_out,
-            "seconds": round(seconds, 3),
-        }
+        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, tally.rows), encoding="utf-8")
+        report = _report(tally, cfg, camera, cam_file, time.time() - started)
         (tmp / "keyframes.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    summary = {
-        "frames": total_frames,
-        "keyframes": len(rows),
-        "target_overlap": cfg.overlap,
-        "overlap_median": report["overlap_median"],
-        "measurements": measurements,
-        "gaps": len(gaps_out),
-        "undistorted": camera is not None,
-    }
-    return StageResult(outputs=[out_dir], warnings=warnings, summary=summary)
+    return StageResult(outputs=[out_dir], warnings=warnings, summary=_summary(report))
 
 
 STAGE = Stage(

@@ -24,13 +24,13 @@ from railsight.config import settings_for_inputs
 from railsight.core.lens import CameraModel, project_camera_points
 from railsight.errors import ConfigError, InputError, ParameterError, ProjectError
 from railsight.io.campaign import read_campaign
+from railsight.io.products.keyframes import KEYFRAMES_COLUMNS
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import create_project
 from railsight.sim.campaign import simulate_campaign, world_spec_for
 from railsight.sim.presets import CampaignSpec, campaign_spec
 from railsight.sim.render import Renderer, RenderSettings
 from railsight.sim.world import World
-from railsight.stages.keyframes import KEYFRAMES_COLUMNS
 
 TARGET = 0.90
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -56,10 +56,10 @@ from railsight.core.frames import FramePositions, MotionMeter, frame_positions
 from railsight.core.timesync import ClockCandidate, ClockOffset, ClockSync, sync_clock
 from railsight.core.trajectory import PendingTrack, Track, TrackCleaning, clean_fixes
 from railsight.errors import InputError, ParameterError
-from railsight.io.atomic import write_json_atomic, write_text_atomic
+from railsight.io.atomic import write_json_atomic
 from railsight.io.gnss_input import GnssData, read_gnss, same_file
 from railsight.io.gpkg import line_layer, point_layer, write_gpkg
-from railsight.io.table import csv_text
+from railsight.io.products.frames import FramesTable, write_frames
 from railsight.io.video_reader import (
     FrameScan,
     VideoInfo,
@@ -124,13 +124,6 @@ def _iso(utc: FloatArray) -> list[str]:
     return out
 
 
-def _fmt(values: FloatArray, decimals: int) -> list[str]:
-    return ["" if not math.isfinite(v) else f"{v:.{decimals}f}" for v in values]
-
-
-FRAMES_COLUMNS = (
-    "frame", "video_time_s", "utc", "e", "n", "h", "heading_deg", "speed_mps", "clip", "gnss_ok", "stopped", "video",
-)
 
 
 @dataclass
@@ -143,23 +136,25 @@ class _VideoResult:
     candidates: list[ClockCandidate] = field(default_factory=list)
 
 
-def _frames_csv(results: list[_VideoResult]) -> str:
-    return csv_text(FRAMES_COLUMNS, _frame_rows(results))
+def _frames_table(results: list[_VideoResult]) -> FramesTable:
+    """frames.csv's columns: every video's frames in order, numbered globally."""
+    def cat(values: list[NDArray[Any]], dtype: type) -> NDArray[Any]:
+        return np.concatenate(values).astype(dtype) if values else np.zeros(0, dtype)
 
-
-def _frame_rows(results: list[_VideoResult]) -> Iterator[list[Any]]:
-    for k, r in enumerate(results):
-        t = r.scan.times_s
-        utc = _iso(t + r.clock.offset_s)
-        cols = [
-            _fmt(t, 6), utc, _fmt(r.pos.e, 4), _fmt(r.pos.n, 4), _fmt(r.pos.h, 4),
-            _fmt(r.pos.heading_deg, 4), _fmt(r.pos.speed_mps, 4),
-        ]
-        for i in range(t.size):
-            yield [
-                r.first_frame + i, *(c[i] for c in cols), int(r.pos.clip[i]),
-                "true" if r.pos.gnss_ok[i] else "false", "true" if r.pos.stopped[i] else "false", k,
-            ]
+    return FramesTable(
+        frame=cat([r.first_frame + np.arange(r.scan.times_s.size) for r in results], np.int64),
+        video_time_s=cat([r.scan.times_s for r in results], np.float64),
+        utc=cat([r.scan.times_s + r.clock.offset_s for r in results], np.float64),
+        e=cat([r.pos.e for r in results], np.float64),
+        n=cat([r.pos.n for r in results], np.float64),
+        h=cat([r.pos.h for r in results], np.float64),
+        heading_deg=cat([r.pos.heading_deg for r in results], np.float64),
+        speed_mps=cat([r.pos.speed_mps for r in results], np.float64),
+        clip=cat([r.pos.clip for r in results], np.int64),
+        gnss_ok=cat([r.pos.gnss_ok for r in results], np.bool_),
+        stopped=cat([r.pos.stopped for r in results], np.bool_),
+        video=cat([np.full(r.scan.times_s.size, k) for k, r in enumerate(results)], np.int64),
+    )
 
 
 def _write_gpkg(path: Path, gnss: GnssData, track: Track, results: list[_VideoResult]) -> None:
@@ -437,7 +432,7 @@ def _write_outputs(
     total, ok = _check_coverage(gnss, results, warnings)
     out_dir = project.stage_dir(STAGE.folder)
     out_dir.mkdir(parents=True, exist_ok=True)
-    frames_csv = write_text_atomic(out_dir / "frames.csv", _frames_csv(results))
+    frames_csv = write_frames(out_dir / "frames.csv", _frames_table(results))
     gpkg = out_dir / "trajectory.gpkg"
     _write_gpkg(gpkg, gnss, track, results)
     report_path = write_json_atomic(out_dir / "ingest.json", _ingest_report(gnss, track, results, lever, total, ok))

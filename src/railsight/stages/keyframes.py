@@ -55,7 +55,6 @@ without editing the file (the manifest records the setting used, so a later
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -87,16 +86,16 @@ from railsight.core.keyframe_selection import (
 from railsight.errors import InputError, ParameterError
 from railsight.io.atomic import atomic_dir
 from railsight.io.camera_json import read_camera_json
-from railsight.io.table import csv_text
+from railsight.io.products.frames import read_frames
+from railsight.io.products.keyframes import KeyframesTable, write_keyframes
 from railsight.io.video_reader import FrameSource, SeekMismatch, small_luma
 from railsight.pipeline import Progress, Stage, StageResult
 from railsight.project import Project, camera_path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KEYFRAMES_COLUMNS", "STAGE", "run"]
+__all__ = ["STAGE", "run"]
 
-KEYFRAMES_COLUMNS = ("frame", "video_time_s", "image", "e", "n", "h", "overlap", "inliers")
 MIN_FRAMES = 2
 #: Key frames queued for writing at most (each holds a decoded full-size frame).
 MAX_PENDING_WRITES = 8
@@ -107,44 +106,26 @@ MAX_PENDING_WRITES = 8
 
 @dataclass
 class _FrameTable:
-    """What ingest/frames.csv says about the frames (global frame numbers)."""
+    """What ingest/frames.csv says about the frames, by global frame number."""
 
     time_s: dict[int, float]
-    enh: dict[int, tuple[str, str, str]]
+    enh: dict[int, tuple[float, float, float]]
     speed: dict[int, float]
     video: dict[int, int]
 
 
 def _read_frames_csv(path: Path) -> _FrameTable | None:
+    """frames.csv (:func:`railsight.io.products.frames.read_frames`) as look-ups by frame; None without the file."""
     if not path.is_file():
         return None
-    table = _FrameTable({}, {}, {}, {})
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if reader.fieldnames is None or "frame" not in reader.fieldnames:
-            raise InputError(f"{path}: has no 'frame' column", hint="rerun 'railsight ingest'")
-        for row in reader:
-            try:
-                f = int(row["frame"])
-            except (TypeError, ValueError):
-                raise InputError(f"{path}: bad frame number {row.get('frame')!r}", hint="rerun 'railsight ingest'") from None
-            if row.get("video_time_s"):
-                table.time_s[f] = float(row["video_time_s"])
-            table.enh[f] = (row.get("e") or "", row.get("n") or "", row.get("h") or "")
-            sp = row.get("speed_mps")
-            if sp:
-                try:
-                    v = float(sp)
-                    if math.isfinite(v):
-                        table.speed[f] = v
-                except ValueError:
-                    pass
-            if row.get("video"):
-                try:
-                    table.video[f] = int(row["video"])
-                except ValueError:
-                    raise InputError(f"{path}: bad video index {row['video']!r} of frame {f}", hint="rerun 'railsight ingest'") from None
-    return table
+    frames = read_frames(path)
+    numbers = frames.frame.tolist()
+    return _FrameTable(
+        time_s={f: t for f, t in zip(numbers, frames.video_time_s.tolist(), strict=True) if math.isfinite(t)},
+        enh={f: (e, n, h) for f, e, n, h in zip(numbers, frames.e.tolist(), frames.n.tolist(), frames.h.tolist(), strict=True)},
+        speed={f: v for f, v in zip(numbers, frames.speed_mps.tolist(), strict=True) if math.isfinite(v)},
+        video={f: v for f, v in zip(numbers, frames.video.tolist(), strict=True) if v >= 0},
+    )
 
 
 @dataclass(frozen=True)
@@ -335,10 +316,6 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
     return paths
 
 
-def _fmt(value: float | None, digits: int) -> str:
-    return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
-
-
 def _check_overlap(cfg: KeyframesSettings) -> None:
     if not 0.5 < cfg.overlap < 0.99:
         raise ParameterError(f"keyframes.overlap {cfg.overlap} must lie between 0.5 and 0.99")
@@ -451,7 +428,7 @@ def _select_video(
 class _Tally:
     """What the videos' selections add up to (keyframes.csv's rows and keyframes.json's figures)."""
 
-    rows: list[list[str]] = field(default_factory=list)
+    rows: list[tuple[int, float, str, float, float, float, float, int]] = field(default_factory=list)
     gaps: list[dict[str, Any]] = field(default_factory=list)
     videos: list[dict[str, Any]] = field(default_factory=list)
     measurements: int = 0
@@ -477,8 +454,9 @@ def _add_video(
         g = base + kf.frame
         t = table.time_s.get(g) if table is not None else None
         t = res.times[kf.frame] if t is None else t
-        e, n, h = table.enh.get(g, ("", "", "")) if table is not None else ("", "", "")
-        tally.rows.append([str(g), f"{t:.6f}", f"images/{g:06d}.jpg", e, n, h, _fmt(kf.overlap, 4), str(kf.inliers)])
+        e, n, h = table.enh.get(g, (math.nan,) * 3) if table is not None else (math.nan,) * 3
+        overlap = math.nan if kf.overlap is None else float(kf.overlap)
+        tally.rows.append((g, float(t), f"images/{g:06d}.jpg", e, n, h, overlap, int(kf.inliers)))
     prev = None
     for kf in res.keyframes:
         if prev is not None and kf.frame - prev >= int(round(cfg.max_gap_s * fps)) - 1 and (kf.overlap or 0) >= cfg.overlap:
@@ -496,9 +474,18 @@ def _add_video(
         warnings.append(f"{path.name}: only {len(res.keyframes)} key frame(s)")
 
 
+def _keyframes_table(rows: list[tuple[int, float, str, float, float, float, float, int]]) -> KeyframesTable:
+    cols = list(zip(*rows, strict=True)) if rows else [()] * 8
+    return KeyframesTable(
+        frame=np.asarray(cols[0], dtype=np.int64), video_time_s=np.asarray(cols[1], dtype=np.float64),
+        image=np.asarray(cols[2], dtype=np.str_), e=np.asarray(cols[3], dtype=np.float64), n=np.asarray(cols[4], dtype=np.float64),
+        h=np.asarray(cols[5], dtype=np.float64), overlap=np.asarray(cols[6], dtype=np.float64), inliers=np.asarray(cols[7], dtype=np.int64),
+    )
+
+
 def _report(tally: _Tally, cfg: KeyframesSettings, camera: Any, cam_file: Path | None, seconds: float) -> dict[str, Any]:
     """keyframes.json."""
-    overlaps = [float(r[6]) for r in tally.rows if r[6]]
+    overlaps = [r[6] for r in tally.rows if math.isfinite(r[6])]
     below = [o for o in overlaps if o < cfg.overlap - 0.10]
     matrix, image_size = tally.matrix, tally.image_size
     assert matrix is not None and image_size is not None
@@ -581,7 +568,7 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
             res, source = _select_video(path, rng, base, expect, geometry_for, cfg, table, writer, progress, warnings)
             _add_video(tally, path, base, res, source, geometries[(source.width, source.height)], table, cfg, warnings)
             first_frame = base + len(res.times)
-        (tmp / "keyframes.csv").write_text(csv_text(KEYFRAMES_COLUMNS, tally.rows), encoding="utf-8")
+        write_keyframes(tmp / "keyframes.csv", _keyframes_table(tally.rows))
         report = _report(tally, cfg, camera, cam_file, time.time() - started)
         (tmp / "keyframes.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return StageResult(outputs=[out_dir], warnings=warnings, summary=_summary(report))

@@ -160,7 +160,7 @@ def write_frames(path: Path, table: FramesTable) -> Path:
         _csv.fmt_float(table.video_time_s, 6),
         _format_utc(table.utc),
         *(_csv.fmt_float(c, 4) for c in (table.e, table.n, table.h, table.heading_deg, table.speed_mps)),
-        _csv.fmt_int(table.clip),
+        [str(v) for v in table.clip.tolist()],  # -1 (no position) is a value here, written as such
         _csv.fmt_flag(table.gnss_ok),
         _csv.fmt_flag(table.stopped),
         _csv.fmt_int(table.video),

@@ -21,13 +21,13 @@ import pytest
 from railsight.config import LeverArm, settings_for_inputs
 from railsight.errors import FormatError, InputError, RailsightError
 from railsight.io.gnss_csv import write_gnss_csv
+from railsight.io.gnss_input import detect_gnss_kind, read_gnss
 from railsight.io.gpkg import read_layer_names
 from railsight.io.gpx import write_gpx
 from railsight.io.nmea import write_nmea
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import create_project
 from railsight.sim.gnss import GnssFixes, simulate_gnss
-from railsight.io.gnss_input import detect_gnss_kind, read_gnss
 
 FPS = 30
 N_FRAMES = 240

@@ -23,9 +23,9 @@ import pytest
 from railsight.config import Settings, settings_for_inputs
 from railsight.errors import InputError
 from railsight.io.campaign import read_campaign
+from railsight.io.video_reader import FrameSource
 from railsight.pipeline import run_stage, stage_by_name
 from railsight.project import Project, create_project, open_project
-from railsight.io.video_reader import FrameSource
 
 GOP = 30
 TARGET = 0.90

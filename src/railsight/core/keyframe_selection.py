@@ -173,7 +173,7 @@ def select_keyframes(
         step = max(1, min(int(predict(key, prev)), max_step))
         results: dict[int, Measurement | None] = {}
 
-        def probe(c: int, key: int = key) -> Measurement | None:
+        def probe(c: int, key: int = key, results: dict[int, Measurement | None] = results) -> Measurement | None:
             if c not in results:
                 results[c] = meas(key, c)
             return results[c]

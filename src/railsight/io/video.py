@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from fractions import Fraction
 
 import av
@@ -78,7 +78,7 @@ def write_video(
     with atomic_path(path) as tmp:
         container = av.open(str(tmp), mode="w", format="mp4")
         if creation_time is not None:
-            stamp = creation_time.astimezone(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.000000Z")
+            stamp = creation_time.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.000000Z")
             container.metadata["creation_time"] = stamp
         try:
             stream = None

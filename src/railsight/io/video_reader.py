@@ -25,7 +25,7 @@ import math
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import UTC, datetime
 from fractions import Fraction
 from functools import partial
 from pathlib import Path
@@ -160,9 +160,8 @@ def _parse_creation_time(text: str | None) -> float | None:
     except ValueError:
         return None
     if stamp.tzinfo is None:  # MP4 creation times are UTC by the standard
-        from datetime import timezone
 
-        stamp = stamp.replace(tzinfo=timezone.utc)
+        stamp = stamp.replace(tzinfo=UTC)
     value = stamp.timestamp()
     # A camera that never had its clock set writes 1904/1970: no information.
     return value if value > 946_684_800 else None

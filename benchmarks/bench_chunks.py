@@ -113,7 +113,8 @@ def main() -> None:
     for workers in args.workers:
         mine = [r for r in rows if r["workers"] == workers]
         base = mine[0]["wall_s"] / mine[0]["km"]
-        print("  " + f"{workers} worker(s): " + ", ".join(f"{r['length_m']:.0f} m {r['wall_s'] / r['km'] / base:.2f} ({r['wall_s'] / r['km']:.0f} s/km)" for r in mine))
+        runs = (f"{r['length_m']:.0f} m {r['wall_s'] / r['km'] / base:.2f} ({r['wall_s'] / r['km']:.0f} s/km)" for r in mine)
+        print("  " + f"{workers} worker(s): " + ", ".join(runs))
     if args.keep is None:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -127,7 +127,10 @@ def main() -> None:
         wc = max(ok, key=lambda r: abs(r["clock_error_ms"]))
         wp = max(ok, key=lambda r: r["checkpoint_rmse_m"])
         print(f"worst clock: {wc['clock_error_ms']:+.2f} ms (seed {wc['seed']}, var {wc['speed_variation']:g}, error {wc['error_s']:+g} s); figure <= 5 ms")
-        print(f"worst check points: {wp['checkpoint_rmse_m']:.4f} m (seed {wp['seed']}, var {wp['speed_variation']:g}, error {wp['error_s']:+g} s); figure <= 0.03 m")
+        print(
+            f"worst check points: {wp['checkpoint_rmse_m']:.4f} m (seed {wp['seed']}, var {wp['speed_variation']:g}, "
+            f"error {wp['error_s']:+g} s); figure <= 0.03 m"
+        )
     print(f"work folder: {root}")
 
 

@@ -19,7 +19,7 @@ from railsight.core.lens import PAPER_HERO5
 from railsight.io.video import write_video
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.motion import Motion, MotionSpec
-from railsight.sim.render import RenderSettings, Renderer, render_sequence
+from railsight.sim.render import Renderer, RenderSettings, render_sequence
 from railsight.sim.world import GaugeDefect, World, WorldSpec
 
 

@@ -83,7 +83,9 @@ def make(length_m: float, chunk_m: float, overlap_m: float, shift_m: float, seed
             n = len(g)
             gmm = 1435.0 + rng.normal(0, 0.5, n)
             tabs.append(sm.GaugeTable(g, np.full(n, tid, np.int64), np.arange(n, dtype=float), gmm, gmm - 1435.0, np.full(n, "ok", dtype=object)))
-        vec.gauge = sm.GaugeTable(*(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
+        vec.gauge = sm.GaugeTable(
+            *(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status"))
+        )
         chunks.append(vec)
     return path, cores, chunks, shifts, cuts, (s, xy, nrm)
 

@@ -128,7 +128,8 @@ def _campaign(out_dir: Path, speed: float, sim: dict[str, Any], progress: Progre
     t0 = time.time()
     simulate_campaign(folder, spec, progress, overwrite=True)
     seconds = time.time() - t0
-    write_json_atomic(marker, {"seconds": round(seconds, 3), "spec": {"preset": spec.preset, "speed_kph": spec.speed_kph, "length_m": spec.length_m, "seed": spec.seed}})
+    spec_json = {"preset": spec.preset, "speed_kph": spec.speed_kph, "length_m": spec.length_m, "seed": spec.seed}
+    write_json_atomic(marker, {"seconds": round(seconds, 3), "spec": spec_json})
     return folder, seconds
 
 

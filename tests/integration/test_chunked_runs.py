@@ -20,7 +20,6 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -291,9 +290,9 @@ def test_killed_at_many_moments_it_resumes_to_the_same_outputs(ingested: Path, r
 
 def test_a_chunk_that_fails_for_a_reason_in_its_data_is_an_outcome_not_a_crash(ingested: Path, tmp_path: Path) -> None:
     """What a worker returns for a chunk whose data cannot be mapped: the reason, its exit code, nothing raised."""
+    from railsight.chunked import ChunkTask, chunk_settings, run_chunk
     from railsight.config import settings_to_yaml
     from railsight.project import open_project
-    from railsight.chunked import ChunkTask, chunk_settings, run_chunk
 
     project = open_project(_copy(ingested, tmp_path / "p"))
     root = project.root / "chunks" / "c0000"

@@ -6,6 +6,7 @@ import csv
 import json
 import subprocess
 import sys
+from datetime import UTC
 from pathlib import Path
 
 import gpxpy
@@ -84,9 +85,9 @@ def test_nmea_parses_with_pynmea2_and_matches_truth(small_campaign: Path) -> Non
         if isinstance(msg, pynmea2.types.talker.RMC):
             date = msg.datestamp
         if isinstance(msg, pynmea2.types.talker.GGA) and date is not None:
-            from datetime import datetime, timezone
+            from datetime import datetime
 
-            stamp = datetime.combine(date, msg.timestamp).replace(tzinfo=timezone.utc)
+            stamp = datetime.combine(date, msg.timestamp).replace(tzinfo=UTC)
             times.append(stamp.timestamp())
             lat.append(msg.latitude)
             lon.append(msg.longitude)

@@ -34,7 +34,7 @@ import pyogrio.raw
 import pytest
 import shapely
 
-from cabview_views import VIEWS, BuiltView, build_view, gauge_tolerance_mm
+from cabview_views import BuiltView, build_view, gauge_tolerance_mm
 from railsight.config import Settings
 from railsight.stages.detect import detect_file
 

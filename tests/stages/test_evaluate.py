@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from shapely.geometry import LineString
+
 from evaluation_inputs import (
     centreline_gauge_points,
     make_project,
@@ -26,8 +28,6 @@ from evaluation_inputs import (
     write_rails_gpkg,
     write_truth_campaign,
 )
-from shapely.geometry import LineString
-
 from railsight.config import settings_from_mapping
 from railsight.io.survey import read_survey_csv
 from railsight.pipeline import run_stage

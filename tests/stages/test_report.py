@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+
 from evaluation_inputs import (
     centreline_gauge_points,
     make_project,
@@ -29,7 +30,6 @@ from evaluation_inputs import (
     write_rails_gpkg,
     write_truth_campaign,
 )
-
 from railsight.config import settings_from_mapping
 from railsight.pipeline import run_stage
 from railsight.project import Project, create_project

@@ -7,15 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fuzzing import Edit, apply_edits, byte_edits
 from railsight.errors import FormatError, ParameterError, RailsightError
 from railsight.io.gnss_csv import read_gnss_csv, write_gnss_csv
 from railsight.sim.gnss import simulate_gnss
 
-T0 = dt.datetime(2024, 5, 1, 10, 0, 0, tzinfo=dt.timezone.utc).timestamp()
+T0 = dt.datetime(2024, 5, 1, 10, 0, 0, tzinfo=dt.UTC).timestamp()
 
 
 def test_roundtrip(tmp_path: Path) -> None:

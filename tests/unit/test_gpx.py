@@ -8,17 +8,17 @@ from pathlib import Path
 import gpxpy
 import numpy as np
 import pytest
-from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fuzzing import Edit, apply_edits, byte_edits
 from railsight.core.gnss import GnssFixes
 from railsight.errors import FormatError, RailsightError
 from railsight.io.gpx import parse_iso_utc, read_gpx, write_gpx
 from railsight.sim.gnss import simulate_gnss
 
 CRS = "EPSG:32636"
-T0 = dt.datetime(2024, 5, 1, 10, 0, 0, tzinfo=dt.timezone.utc).timestamp()
+T0 = dt.datetime(2024, 5, 1, 10, 0, 0, tzinfo=dt.UTC).timestamp()
 
 
 def _truth():
@@ -91,7 +91,7 @@ def test_gpx10_and_bad_points(tmp_path: Path) -> None:
     )
     fx, stats = read_gpx(p)
     assert len(fx) == 1 and stats.malformed == 2
-    assert fx.utc[0] == pytest.approx(dt.datetime(2023, 12, 31, 23, 0, 1, 500000, tzinfo=dt.timezone.utc).timestamp())
+    assert fx.utc[0] == pytest.approx(dt.datetime(2023, 12, 31, 23, 0, 1, 500000, tzinfo=dt.UTC).timestamp())
     assert fx.quality[0] == 2 and fx.nsat[0] == 9 and fx.speed_mps[0] == 3.5 and fx.course_deg[0] == 90.0
 
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pynmea2
 import pytest
-from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fuzzing import Edit, apply_edits, byte_edits
 from railsight.core.gnss import GnssFixes
 from railsight.errors import FormatError, RailsightError
 from railsight.io.nmea import (
@@ -24,7 +24,7 @@ from railsight.io.nmea import (
 from railsight.sim.gnss import simulate_gnss
 
 CRS = "EPSG:32636"
-T0 = dt.datetime(2024, 5, 1, 23, 58, 0, tzinfo=dt.timezone.utc).timestamp()
+T0 = dt.datetime(2024, 5, 1, 23, 58, 0, tzinfo=dt.UTC).timestamp()
 
 
 def _truth(duration: float = 240.0):

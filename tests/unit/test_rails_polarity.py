@@ -95,7 +95,8 @@ def test_subpixel_edges_of_a_dark_head_and_of_a_head_on_its_foot(look: str) -> N
     assert np.allclose(width, T_PX, atol=0.15)
     # A head fixed to the wrong polarity is not measured.
     wrong = "bright" if look == "dark-head" else "dark"
-    assert tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st.model_copy(update={"head_polarity": wrong})).profile) is None
+    profile = track_params(st.model_copy(update={"head_polarity": wrong})).profile
+    assert tc.refine_rail(img.astype(np.float32), np.ones(img.shape, bool), guess, GSD, profile) is None
 
 
 def _track_image(head: float, bg: float, foot: float | None, gsd: float = 0.02, size: int = 400) -> np.ndarray:

@@ -25,8 +25,8 @@ from shapely.geometry import Polygon
 
 from railsight.config import DetectSettings, Settings
 from railsight.core import seams as sm
-from railsight.core.chunking import core_polygon
 from railsight.core import track as tc
+from railsight.core.chunking import core_polygon
 from railsight.errors import ParameterError, ProjectError
 from railsight.io.geotiff import write_geotiff
 from railsight.io.gpkg import point_layer, write_gpkg
@@ -130,7 +130,9 @@ def campaign(kappa: float, seed: int = 0) -> Campaign:
             tabs.append(sm.GaugeTable(line.at(sg, lat) + SHIFTS[c], np.full(len(sg), tid, np.int64), local, gmm, dev, status.astype(object)))
             for d in tc.defect_stretches_along(centre, local, dev, status, STEP):
                 vec.defects.append(sm.DefectLine(d.line, tid, d.from_m, d.to_m, d.max_deviation_mm, d.status))
-        vec.gauge = sm.GaugeTable(*(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
+        vec.gauge = sm.GaugeTable(
+            *(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status"))
+        )
         chunks.append(vec)
     return Campaign(line, path_xy, cores, chunks)
 
@@ -451,7 +453,9 @@ def test_any_cuts_shifts_and_directions_merge_into_one_track(kappa: float, cuts:
         off = data.draw(hs.floats(0.0, 0.99))
         sg = (b - off - np.arange(0.0, b - a - off, STEP)) if reverse else (a + off + np.arange(0.0, b - a - off, STEP))
         gmm = np.full(len(sg), 1435.0)
-        vec.gauge = sm.GaugeTable(line.at(sg) + shift, np.full(len(sg), tid, np.int64), np.abs(sg - (b if reverse else a)), gmm, gmm - 1435.0, np.full(len(sg), "ok", dtype=object))
+        vec.gauge = sm.GaugeTable(
+            line.at(sg) + shift, np.full(len(sg), tid, np.int64), np.abs(sg - (b if reverse else a)), gmm, gmm - 1435.0, np.full(len(sg), "ok", dtype=object)
+        )
         chunks.append(vec)
     res = sm.merge_detections(chunks, cores, path, gauge_step_m=STEP)
     assert not res.warnings and list(res.members) == [0]

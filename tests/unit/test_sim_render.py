@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
-import cv2
 
 from railsight.core.lens import PAPER_HERO5, CameraModel, project_camera_points
 from railsight.errors import ParameterError
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.motion import Motion, MotionSpec
-from railsight.sim.render import RenderSettings, Renderer, render_sequence
+from railsight.sim.render import Renderer, RenderSettings, render_sequence
 from railsight.sim.world import GaugeDefect, World, WorldSpec
 
 SHARP = RenderSettings(read_noise=0.0, shot_noise=0.0, exposure_s=0.0)
@@ -71,7 +71,6 @@ def test_target_edges_and_corners_agree_with_the_camera_model(full_frame) -> Non
             a, b, qq = _project(np.array([q - 0.045 * out, q + 0.045 * out, q]), c, r, PAPER_HERO5)
             found = _crossing(gray, a, b)
             d = b - a
-            nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
             dirn = d / np.linalg.norm(d)
             # Error across the edge (along the sampling direction): the edge's own direction is free.
             errs.append(abs(np.dot(found - qq, dirn)))

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fuzzing import Edit, apply_edits, byte_edits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fuzzing import Edit, apply_edits, byte_edits
 from railsight.core.metrics import sample_polyline
 from railsight.errors import FormatError, RailsightError
 from railsight.io.survey import (

@@ -72,7 +72,9 @@ def test_speed_correlation_recovers_offset() -> None:
     true_offset = 1234.567
     video_t = np.arange(0, 40, 1 / 30)
     gnss_t = np.arange(1200, 1300, 0.1)
-    speed = lambda t: 5.0 + 0.6 * np.sin(2 * np.pi * (t - 1200) / 9.0) + 0.3 * np.sin(2 * np.pi * (t - 1200) / 23.0)
+    def speed(t: np.ndarray) -> np.ndarray:
+        return 5.0 + 0.6 * np.sin(2 * np.pi * (t - 1200) / 9.0) + 0.3 * np.sin(2 * np.pi * (t - 1200) / 23.0)
+
     visual = 3.7 * speed(video_t + true_offset) + rng.normal(0, 0.2, video_t.size)
     gnss_speed = speed(gnss_t) + rng.normal(0, 0.05, gnss_t.size)
     est = offset_from_speed_correlation(video_t, visual, gnss_t, gnss_speed)

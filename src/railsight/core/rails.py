@@ -112,7 +112,7 @@ class ChainStats:
 # --------------------------------------------------------------------------- classification
 def grey(rgb: U8) -> U8:
     """Grey scale of an RGB image (ITU-R BT.601 weights, as OpenCV)."""
-    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+    return np.asarray(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY), dtype=np.uint8)
 
 
 def _odd(n: float) -> int:
@@ -131,7 +131,7 @@ def pixel_features(rgb: U8, gsd_m: float, head_width_m: float) -> NDArray[np.flo
     img = np.ascontiguousarray(rgb)
     g = grey(img)
     t_px = head_width_m / gsd_m
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2)
+    k = np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2), dtype=np.uint8)
     top = cv2.morphologyEx(g, cv2.MORPH_TOPHAT, k)
     black = cv2.morphologyEx(g, cv2.MORPH_BLACKHAT, k)
     gf = g.astype(np.float32)
@@ -256,7 +256,7 @@ def bootstrap_labels(
     t_px = settings.hough.rail_head_width_m / gsd_m
     g = grey(rgb)
     g = np.where(valid, g, np.uint8(int(np.median(g[valid])) if valid.any() else 0))
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2)
+    k = np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2.2 * t_px),) * 2), dtype=np.uint8)
     inner = valid_interior(valid)
     gauge_px = (settings.gauge_mm / 1000.0 + settings.hough.rail_head_width_m) / gsd_m
     want = {"auto": (1, -1), "bright": (1,), "dark": (-1,)}[settings.head_polarity]
@@ -270,10 +270,10 @@ def bootstrap_labels(
         # rails.  Counts of pairs do not compare across channels (colour pairs feet and fastenings as
         # well), so the labels whose heads stand out more from what lies beside them (Fisher's criterion
         # in RGB) win.
-        lab = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2LAB)
+        lab = np.asarray(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2LAB), dtype=np.uint8)
         for ch in (1, 2):
             c = np.where(valid, lab[..., ch], np.uint8(int(np.median(lab[..., ch][valid])) if valid.any() else 128))
-            for q, (segs_q, idx_q) in _bootstrap_lines(c, valid, inner, k, gsd_m, gauge_px, settings, (1, -1)).items():
+            for segs_q, idx_q in _bootstrap_lines(c, valid, inner, k, gsd_m, gauge_px, settings, (1, -1)).values():
                 if len(idx_q) > max(score.values(), default=0):
                     found[0], score[0] = (segs_q, idx_q), len(idx_q)
         if 0 in found:
@@ -319,8 +319,8 @@ def _bootstrap_lines(
     found: dict[int, tuple[list[Segment], list[int]]] = {}
     for pol in polarities:
         # Thin lines of this polarity only: rails stand out, sleepers and fields (wider) do not.
-        hat = cv2.morphologyEx(g, cv2.MORPH_TOPHAT if pol > 0 else cv2.MORPH_BLACKHAT, k)
-        hat = cv2.normalize(hat, None, 0, 255, cv2.NORM_MINMAX) if hat.max() > 0 else hat
+        hat = np.asarray(cv2.morphologyEx(g, cv2.MORPH_TOPHAT if pol > 0 else cv2.MORPH_BLACKHAT, k), dtype=np.uint8)
+        hat = np.asarray(cv2.normalize(hat, None, 0, 255, cv2.NORM_MINMAX), dtype=np.uint8) if hat.max() > 0 else hat
         edges, dil = edge_image(hat, 60, 150, settings.hough.dilate_px, settings.hough.dilate_iterations)
         edges &= inner
         dil &= inner
@@ -538,7 +538,7 @@ def project_grey(rgb: U8, axis: NDArray[np.float64] | None) -> NDArray[np.float3
     """The image along a colour axis (:func:`head_axis`), float32; the plain grey scale without one."""
     if axis is None:
         return grey(rgb).astype(np.float32)
-    return cv2.transform(np.ascontiguousarray(rgb, np.float32), np.asarray(axis, np.float32).reshape(1, 3))
+    return np.asarray(cv2.transform(np.ascontiguousarray(rgb, np.float32), np.asarray(axis, np.float32).reshape(1, 3)), dtype=np.float32)
 
 
 def track_grey(
@@ -613,7 +613,7 @@ def valid_interior(valid: NDArray[np.bool_], px: int = 5) -> NDArray[np.bool_]:
 def gradient(grey_img: U8) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Sobel gradient ``(gx, gy)`` of a grey image (the direction Canny's edges have)."""
     g = grey_img.astype(np.float32)
-    return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    return np.asarray(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), dtype=np.float32), np.asarray(cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3), dtype=np.float32)
 
 
 def edge_image(grey_img: U8, low: int, high: int, dilate_px: int, iterations: int) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -954,7 +954,7 @@ def window_segments(
             img = np.zeros((h, w), np.uint8)
             img[ey[sel], ex[sel]] = 1
             if settings.dilate_iterations > 0:
-                img = cv2.dilate(img, kernel, iterations=settings.dilate_iterations)
+                img = np.asarray(cv2.dilate(img, kernel, iterations=settings.dilate_iterations), dtype=np.uint8)
             lines = hough_lines(
                 img > 0, settings.hough_theta_deg, threshold, settings.hough_max_lines, th, 2 * settings.slope_tolerance_deg
             )
@@ -1003,9 +1003,9 @@ def window_segments(
         finals = finals[slope_constraint(finals, dom, settings.slope_tolerance_deg)]
         if stats is not None:
             stats.final_lines += len(finals)
-        qy, qx = np.nonzero(pts)
-        qx = qx.astype(np.float64)
-        qy = qy.astype(np.float64)
+        qy_px, qx_px = np.nonzero(pts)
+        qx = qx_px.astype(np.float64)
+        qy = qy_px.astype(np.float64)
         kept: list[Segment] = []
         for rho, theta in finals:
             for p0, p1, n in line_extents(

@@ -271,9 +271,9 @@ def grid_ground(
         if len(seg):
             value[flat[a]] = float(np.median(seg))
             support[flat[a]] = len(seg)
-    value = value.reshape(ns, nd)
-    have = np.isfinite(value)
-    filled = np.where(have, value, 0.0)
+    value_grid = value.reshape(ns, nd)
+    have = np.isfinite(value_grid)
+    filled = np.where(have, value_grid, 0.0)
     weight = have.astype(np.float64)
     out = filled.copy()
     missing = ~have
@@ -286,7 +286,7 @@ def grid_ground(
         out[fill] = num[fill] / den[fill]
         missing &= ~fill
     if missing.any():
-        out[missing] = float(np.median(value[have]))
+        out[missing] = float(np.median(value_grid[have]))
     out = gaussian_filter(out, 0.5, mode="nearest")
     return GroundGrid(float(s0), float(cell), float(d0), float(cell), out.astype(np.float32), support.reshape(ns, nd))
 

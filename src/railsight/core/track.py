@@ -145,8 +145,8 @@ def chain_segments(segments: list[Segment], gsd_m: float, settings: ChainParams)
     from scipy.cluster.hierarchy import DisjointSet
 
     rails = DisjointSet(range(n))
-    for i, j in pairs:
-        rails.merge(i, j)
+    for one, other in pairs:
+        rails.merge(one, other)
     out = []
     # Groups in the order of their lowest segment, each in segment order: the stations' sums stay the same.
     for group in (sorted(g) for g in rails.subsets()):

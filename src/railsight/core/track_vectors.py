@@ -33,5 +33,7 @@ def track_vectors(
         ))
         out.defects += [sm.DefectLine(d.line, k, d.from_m, d.to_m, d.max_deviation_mm, d.status) for d in defects[k]]
     if tabs:
-        out.gauge = sm.GaugeTable(*(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status")))
+        out.gauge = sm.GaugeTable(
+            *(np.concatenate([getattr(t, f) for t in tabs]) for f in ("xy", "track_id", "chainage_m", "gauge_mm", "deviation_mm", "status"))
+        )
     return out

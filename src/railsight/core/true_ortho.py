@@ -333,6 +333,6 @@ def render_tile(
         acc[idx] += sample.astype(np.float32) * wt[:, None]
         wsum[idx] += wt
     alpha = wsum > 0
-    bgr = acc / np.maximum(wsum, np.float32(1e-12))[:, None]
+    bgr = np.asarray(acc / np.maximum(wsum, np.float32(1e-12))[:, None], dtype=np.float32)  # float32 / float32: no copy
     fp_out = np.where(np.isfinite(best_fp), best_fp, np.float32(np.nan)).astype(np.float32)  # effective, see above
     return TileResult(bgr.reshape(h, w, 3), alpha.reshape(h, w), fp_out.reshape(h, w), used)

@@ -108,7 +108,8 @@ class CaseResult:
             f"{'-' if self.false_defects is None else self.false_defects}/{'-' if self.defects is None else self.defects}  "
             f"cp {f(self.checkpoint_rmse_m, '.3f')} m  ortho edges {f(self.ortho_edge_rms_gsd, '.2f')} GSD "
             f"({f(self.ortho_edge_mean_mm, '+.1f')} mm)  ortho heads: top {f(self.ortho_top_mean_mm, '+.1f')} mm "
-            f"gauge {f(self.ortho_gauge_mean_mm, '+.1f')}/{f(self.ortho_gauge_rms_mm, '.1f')} mm  clock {f(self.clock_error_s, '+.4f')} s  {self.seconds:4.0f} s"
+            f"gauge {f(self.ortho_gauge_mean_mm, '+.1f')}/{f(self.ortho_gauge_rms_mm, '.1f')} mm  "
+            f"clock {f(self.clock_error_s, '+.4f')} s  {self.seconds:4.0f} s"
             + (f"  FAILED: {self.error}" if self.returncode else "")
         )
 

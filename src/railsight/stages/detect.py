@@ -183,7 +183,7 @@ def _downsample(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -
         return rgb, valid
     h, w = valid.shape
     size = (max(1, w // factor), max(1, h // factor))
-    small = cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA)
+    small = np.asarray(cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
     ok = cv2.resize(valid[: size[1] * factor, : size[0] * factor].astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA)
     return small, ok == 255
 
@@ -431,9 +431,9 @@ def _block_pieces(
         # The heads are measured on the plain grey and, when training found one, along the heads' colour
         # axis (where they are brighter than what lies beside them by construction); the image on which a
         # rail measures at more stations is the one its head shows on.
-        greys = [(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), params.profile)]
+        greys = [(np.asarray(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), dtype=np.float32), params.profile)]
         if model.head_axis is not None:
-            greys.append((cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), _bright(params.profile)))
+            greys.append((np.asarray(cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), dtype=np.float32), _bright(params.profile)))
         for line in tc.chain_segments(segs, gsd_full, params.chain):
             stats.lines += 1
             measured = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
@@ -833,7 +833,7 @@ def _debug_window(reader: OrthoReader, res: DetectionResult, st: DetectSettings,
 def _upscaled(img: NDArray[Any], w: int, h: int, scale: float) -> NDArray[np.uint8]:
     """A window image (grey or RGB) as RGB, enlarged by ``scale`` (nearest neighbour)."""
     im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-    return cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST)
+    return np.asarray(cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
 
 
 def _framed(img: NDArray[np.uint8], title: str, tile_px: int) -> NDArray[np.uint8]:

@@ -247,7 +247,11 @@ def _truth_rails(
 ) -> dict[str, Any]:
     lines = _truth_lines(truth / ("rails.geojson" if cfg.rail_line == "head_centre" else "edges.geojson"))
     clipped = mt.clip_lines(list(lines.values()), corridor) if corridor is not None else [mt.as_line(c) for c in lines.values()]
-    samples = [mt.sample_polyline(np.column_stack([np.asarray(c.coords)[:, :2], np.zeros(len(c.coords))]), cfg.truth_step_m) for c in clipped if c.length > cfg.truth_step_m]
+    samples = [
+        mt.sample_polyline(np.column_stack([np.asarray(c.coords)[:, :2], np.zeros(len(c.coords))]), cfg.truth_step_m)
+        for c in clipped
+        if c.length > cfg.truth_step_m
+    ]
     xy = np.concatenate(samples)[:, :2] if samples else np.zeros((0, 2))
     match = mt.match_points_to_rails(xy, det.rails, det.partners(), cfg.match_distance_m, 0.0)
     out = _rail_stats(match, len(xy))
@@ -264,7 +268,10 @@ def _truth_rails(
     gauge: dict[str, Any] = {"compared": 0, "rmse_mm": None, "mean_mm": None, "max_abs_mm": None}
     tracks = sorted({t for t, _ in edges})
     if len(det.gauge_xy) and tracks:
-        per_track = np.stack([mt.truth_gauge_at(det.gauge_xy, edges[(t, "left")], edges[(t, "right")]) for t in tracks if (t, "left") in edges and (t, "right") in edges], axis=1)
+        per_track = np.stack(
+            [mt.truth_gauge_at(det.gauge_xy, edges[(t, "left")], edges[(t, "right")]) for t in tracks if (t, "left") in edges and (t, "right") in edges],
+            axis=1,
+        )
         truth_mm = per_track.min(axis=1) * 1000.0
         ok = np.isfinite(det.gauge_mm) & (np.abs(truth_mm - cfg.nominal_gauge_mm) < 100.0)
         if corridor is not None:

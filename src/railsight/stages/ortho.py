@@ -188,7 +188,7 @@ class _Images:
             raise InputError(f"{path}: missing or unreadable key frame", hint="rerun 'railsight keyframes --force'")
         if img.shape[:2] != (v.height, v.width):
             raise InputError(f"{path}: is {img.shape[1]}x{img.shape[0]} but the model's camera is {v.width}x{v.height}")
-        return img
+        return np.asarray(img, dtype=np.uint8)  # IMREAD_COLOR gives uint8: no copy
 
     def feather(self, i: int) -> NDArray[np.float32]:
         """Feather weights of view ``i``'s mask (key frames of one video share one mask: computed once)."""

@@ -510,7 +510,9 @@ def _read_control(project: Project, settings: Settings, kfs: _KeyFrames) -> _Con
     return ctl
 
 
-def _read_gcp_list(project: Project, settings: Settings, kfs: _KeyFrames, ctl: _Control | None) -> list[tuple[str, str, NDArray[np.float64], NDArray[np.float64]]]:
+def _read_gcp_list(
+    project: Project, settings: Settings, kfs: _KeyFrames, ctl: _Control | None
+) -> list[tuple[str, str, NDArray[np.float64], NDArray[np.float64]]]:
     """ODM observations as (gcp id, image name, uv, local xyz); image names must be key frames."""
     from pyproj import CRS, Transformer
 

@@ -279,9 +279,9 @@ def _reconstruction_section(project: Project) -> _Section:
         sec.text(f"GCP {r['id']} left out: the other GCPs place it {r['leave_one_out_m']:.3f} m from its survey.")
     cp = project.root / "reconstruction/checkpoints.csv"
     if cp.is_file():
-        rows = _read_csv(cp)
-        if rows:
-            sec.table(["check point", "dE (m)", "dN (m)", "dh (m)"], [[r["id"], *(_num(r.get(c)) for c in ("dE", "dN", "dh"))] for r in rows],
+        checks = _read_csv(cp)
+        if checks:
+            sec.table(["check point", "dE (m)", "dN (m)", "dh (m)"], [[r["id"], *(_num(r.get(c)) for c in ("dE", "dN", "dh"))] for r in checks],
                       caption="check points: model minus survey")
     return sec
 
@@ -315,8 +315,9 @@ def _read_detect(project: Project, settings: Settings) -> _DetectData | None:
     rails: list[tuple[NDArray[np.float64], str, int]] = []
     if "rails" in names:
         lay = read_layer(p, "rails", crs)
-        sides = lay.attributes.get("side", np.full(len(lay.geometries), ""))
-        tracks = lay.attributes.get("track_id", np.zeros(len(lay.geometries), int))
+        # read_layer's columns are arrays (Layer's Mapping[str, ArrayLike] is the writer's looser contract).
+        sides = np.asarray(lay.attributes.get("side", np.full(len(lay.geometries), "")))
+        tracks = np.asarray(lay.attributes.get("track_id", np.zeros(len(lay.geometries), int)))
         rails = [(np.asarray(g.coords)[:, :2], str(s), int(t)) for g, s, t in zip(lay.geometries, sides, tracks, strict=True)]
     gauge: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], list[str], NDArray[np.float64]]] = {}
     if "gauge" in names:
@@ -326,15 +327,16 @@ def _read_detect(project: Project, settings: Settings) -> _DetectData | None:
         ch = np.asarray(lay.attributes.get("chainage_m", np.arange(n, dtype=float)), dtype=np.float64)
         g = np.asarray(lay.attributes.get("gauge_mm", np.full(n, np.nan)), dtype=np.float64)
         dev = np.asarray(lay.attributes.get("deviation_mm", np.full(n, np.nan)), dtype=np.float64)
-        st = [str(s) for s in lay.attributes.get("status", np.full(n, "ok"))]
+        st = [str(s) for s in np.asarray(lay.attributes.get("status", np.full(n, "ok")))]
         for t in sorted(set(tr.tolist())):
             m = tr == t
             gauge[t] = (ch[m], g[m], [s for s, k in zip(st, m, strict=True) if k], dev[m])
     defects: list[tuple[NDArray[np.float64], dict[str, Any]]] = []
     if "defects" in names:
         lay = read_layer(p, "defects", crs)
+        columns = {k: np.asarray(v) for k, v in lay.attributes.items()}
         for i, geom in enumerate(lay.geometries):
-            attrs = {k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in lay.attributes.items()}
+            attrs = {k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in columns.items()}
             defects.append((np.asarray(geom.coords)[:, :2], attrs))
     return _DetectData(rails, gauge, defects)
 
@@ -433,7 +435,7 @@ def _gauge_section(settings: Settings, det: _DetectData | None, width: int) -> _
         sec.text("Bands: where detect's classification of the points changes (set report.gauge_bands_mm to draw fixed limits).")
     sec.image(gauge_plot({t: (c, g, s) for t, (c, g, s, _) in det.gauge.items()}, nominal, bands, width), "gauge along chainage")
     rows = []
-    for t, (c, g, s, d) in sorted(det.gauge.items()):
+    for t, (_c, g, s, _d) in sorted(det.gauge.items()):
         counts = {k: s.count(k) for k in ("ok", "alert", "intervention")}
         rows.append([t, len(g), float(np.nanmean(g)), float(np.nanmin(g)), float(np.nanmax(g)), counts["ok"], counts["alert"], counts["intervention"]])
     sec.table(["track", "points", "mean (mm)", "min (mm)", "max (mm)", "ok", "alert", "intervention"], rows)

@@ -34,6 +34,7 @@ from railsight.errors import ParameterError, RailsightError
 
 if TYPE_CHECKING:
     from railsight.project import Project
+    from railsight.study import StudyRun
 
 app = typer.Typer(
     name="railsight",
@@ -396,7 +397,7 @@ def study(
     for col in ("speed km/h", "overlap", "outcome", "key frames", "check point RMSE m", "rail RMSE m", "seconds"):
         table.add_column(col, justify="right" if col not in ("outcome",) else "left")
 
-    def row(run) -> None:  # type: ignore[no-untyped-def]
+    def row(run: StudyRun) -> None:
         r = run.result
         table.add_row(f"{run.speed_kph:g}", f"{run.overlap:.2f}", run.outcome if "error" not in r else f"failed: {r['error'][:60]}",
                       str(r.get("keyframes")), str(r.get("checkpoint_rmse_truth_m") or r.get("checkpoint_rmse_survey_m")),

@@ -34,7 +34,7 @@ from typing import Any
 from railsight.errors import ParameterError
 from railsight.io.atomic import write_json_atomic, write_text_atomic
 from railsight.io.table import csv_text
-from railsight.pipeline import Progress, Stage, StageReport, registered_stages, run_pipeline, run_stage
+from railsight.pipeline import Progress, Stage, StageReport, StageResult, registered_stages, run_pipeline, run_stage
 from railsight.project import Project
 
 log = logging.getLogger(__name__)
@@ -219,7 +219,8 @@ def run_study(
     out.mkdir(parents=True, exist_ok=True)
     sim = {"preset": preset, "length_m": length_m, "seed": seed}
     runs: list[StudyRun] = []
-    sim_stage = Stage("simulate", "campaigns", None, (), lambda p, s: [], lambda p, s, g: None)  # type: ignore[arg-type,return-value]
+    # Only its name is used (for the progress bar): it never runs.
+    sim_stage = Stage("simulate", "campaigns", None, (), lambda p, s: [], lambda p, s, g: StageResult([]))
     for speed in speeds:
         campaign: Path | None = None
         sim_seconds = 0.0

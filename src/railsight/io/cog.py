@@ -243,7 +243,8 @@ class CogWriter:
             f'<VRTDataset rasterXSize="{spec.width}" rasterYSize="{spec.height}"><SRS>{escape(wkt)}</SRS>'
             f"<GeoTransform>{t.c!r}, {t.a!r}, {t.b!r}, {t.f!r}, {t.d!r}, {t.e!r}</GeoTransform>{''.join(bands)}</VRTDataset>"
         )
-        path = Path(self._work.name) / "levels.vrt"  # type: ignore[union-attr]
+        assert self._work is not None  # made by __enter__
+        path = Path(self._work.name) / "levels.vrt"
         path.write_text(xml, encoding="utf-8")
         return path
 

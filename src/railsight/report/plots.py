@@ -163,7 +163,7 @@ def ortho_overview(
 def gauge_plot(
     tracks: Mapping[int, tuple[NDArray[np.float64], NDArray[np.float64], Sequence[str]]],
     nominal_mm: float,
-    bands: Sequence[tuple[float, float, str, str]],
+    bands: Sequence[tuple[float, float, str, str | None]],
     width_px: int = 1400,
 ) -> bytes:
     """Gauge along chainage per track, points coloured by status, with the tolerance bands.
@@ -175,7 +175,7 @@ def gauge_plot(
     nominal_mm
         Nominal gauge (the zero of the deviations).
     bands
-        ``(low_mm, high_mm, colour, label)`` deviation bands drawn behind the points.
+        ``(low_mm, high_mm, colour, label)`` deviation bands drawn behind the points (label None: not in the legend).
     """
     size, dpi = _size(width_px, 0.3 * max(1, len(tracks)))
     fig, axes = plt.subplots(max(1, len(tracks)), 1, figsize=size, squeeze=False, sharex=True)

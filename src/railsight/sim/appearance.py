@@ -387,7 +387,8 @@ def paint_block(p: OrthoPainter, r0: int, nr: int, c0: int, c1: int) -> tuple[ND
     from railsight.sim.render import _sample_mip
 
     world, sp, t = p.world, p.spec, p.transform
-    app: OrthoAppearance = sp.appearance  # type: ignore[assignment]
+    app = sp.appearance
+    assert app is not None  # the painter calls this only for a spec with an appearance
     wsp = world.spec
     g = sp.gsd_m
     cols = np.arange(c0, c1)

@@ -133,7 +133,7 @@ def motion_spec_for(spec: CampaignSpec) -> MotionSpec:
         speed_variation=spec.speed_variation if profile == "cruise" else 0.0,
         camera_height_m=spec.camera_height_m,
         pitch_deg=spec.camera_pitch_deg,
-        lever_arm=tuple(float(v) for v in spec.lever_arm_m),  # type: ignore[arg-type]
+        lever_arm=(float(spec.lever_arm_m[0]), float(spec.lever_arm_m[1]), float(spec.lever_arm_m[2])),
         seed=spec.seed,
     )
 

@@ -288,15 +288,18 @@ class Motion:
     def _stop_times(self) -> tuple[float, float, float, float]:
         """Start of braking, halt, pulling away, back at speed (s) of a ``stop_at_m`` run."""
         sp = self.spec
-        a = float(sp.accel_mps2)  # type: ignore[arg-type]
-        t1 = (float(sp.stop_at_m) - sp.start_chainage_m - 0.5 * self.v**2 / a) / self.v  # type: ignore[arg-type]
+        # Only a stop_at_m run stops, and Motion.__init__ requires its accel_mps2.
+        assert sp.accel_mps2 is not None and sp.stop_at_m is not None
+        a = float(sp.accel_mps2)
+        t1 = (float(sp.stop_at_m) - sp.start_chainage_m - 0.5 * self.v**2 / a) / self.v
         t2 = t1 + self.v / a
         t3 = t2 + sp.stop_s
         return t1, t2, t3, t3 + self.v / a
 
     def _stop_chainage(self, t: FloatArray) -> FloatArray:
-        a = float(self.spec.accel_mps2)  # type: ignore[arg-type]
-        s_stop = float(self.spec.stop_at_m)  # type: ignore[arg-type]
+        assert self.spec.accel_mps2 is not None and self.spec.stop_at_m is not None  # as in _stop_times
+        a = float(self.spec.accel_mps2)
+        s_stop = float(self.spec.stop_at_m)
         t1, t2, t3, t4 = self._stop_times()
         s1 = self.spec.start_chainage_m + self.v * t1
         brake = s1 + self.v * (t - t1) - 0.5 * a * (t - t1) ** 2
@@ -310,13 +313,15 @@ class Motion:
 
     def _variation_speed(self, t: FloatArray) -> FloatArray:
         amp = 0.5 * self.spec.speed_variation * self.v
-        return sum(amp * np.sin(2.0 * math.pi * t / p) for p in self.spec.speed_periods_s)  # type: ignore[return-value]
+        p1, p2 = self.spec.speed_periods_s
+        return amp * np.sin(2.0 * math.pi * t / p1) + amp * np.sin(2.0 * math.pi * t / p2)
 
     def _variation_distance(self, t: FloatArray) -> FloatArray:
         # Integral of _variation_speed from 0 to t.
         amp = 0.5 * self.spec.speed_variation * self.v
-        return sum(  # type: ignore[return-value]
-            amp * p / (2.0 * math.pi) * (1.0 - np.cos(2.0 * math.pi * t / p)) for p in self.spec.speed_periods_s
+        p1, p2 = self.spec.speed_periods_s
+        return amp * p1 / (2.0 * math.pi) * (1.0 - np.cos(2.0 * math.pi * t / p1)) + amp * p2 / (2.0 * math.pi) * (
+            1.0 - np.cos(2.0 * math.pi * t / p2)
         )
 
     def time_at_chainage(self, s: float) -> float:

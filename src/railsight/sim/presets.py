@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 from railsight.errors import ParameterError
 
@@ -261,11 +261,12 @@ def campaign_spec(preset: str = "demo", **overrides: object) -> CampaignSpec:
     """
     if preset not in PRESETS:
         raise ParameterError(f"--preset: unknown preset {preset!r}", hint=f"presets: {', '.join(PRESETS)}")
-    given = {k: v for k, v in overrides.items() if v is not None}
+    # Values of mixed types, one per CampaignSpec field; validate_spec checks them.
+    given: dict[str, Any] = {k: v for k, v in overrides.items() if v is not None}
     unknown = sorted(set(given) - {f.name for f in fields(CampaignSpec)})
     if unknown:
         raise ParameterError(f"unknown simulation parameter(s): {', '.join(unknown)}")
-    return validate_spec(replace(PRESETS[preset], **given))  # type: ignore[arg-type]
+    return validate_spec(replace(PRESETS[preset], **given))
 
 
 def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> CampaignSpec:
@@ -302,7 +303,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
     def pick(options: tuple[_T, ...], p: tuple[float, ...]) -> _T:
         return options[int(rng.choice(len(options), p=np.asarray(p) / sum(p)))]
 
-    profile = pick(("constant", "cruise", "accelerate", "stop"), (0.3, 0.3, 0.2, 0.2))
+    profile: SpeedProfile | Literal["constant"] = pick(("constant", "cruise", "accelerate", "stop"), (0.3, 0.3, 0.2, 0.2))
     speed = float(rng.uniform(8.0, 25.0))
     accel = float(rng.uniform(0.6, 1.2))
     if profile in ("accelerate", "stop"):
@@ -325,7 +326,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
         seed=int(seed),
         speed_kph=round(speed, 2),
         radius_m=round(radius, 1),
-        speed_profile="cruise" if profile == "constant" else profile,  # type: ignore[arg-type]
+        speed_profile="cruise" if profile == "constant" else profile,
         speed_variation=float(rng.uniform(0.05, 0.12)) if profile == "cruise" else 0.0,
         accel_mps2=round(accel, 3),
         stop_s=round(float(rng.uniform(1.0, 4.0)), 2),
@@ -333,7 +334,7 @@ def draw_campaign(seed: int, base: CampaignSpec | str = "test-recon") -> Campaig
         distortion_scale=round(float(rng.uniform(0.2, 1.1)), 3),
         camera_height_m=round(float(rng.uniform(1.8, 3.5)), 3),
         camera_pitch_deg=round(float(rng.uniform(7.0, 18.0)), 2),
-        lever_arm_m=tuple(round(v, 3) for v in lever),  # type: ignore[arg-type]
+        lever_arm_m=(round(lever[0], 3), round(lever[1], 3), round(lever[2], 3)),
         lever_arm_measured=bool(rng.random() < 0.6),
         gnss_rate_hz=rate,
         gnss_noise=noise,

@@ -803,21 +803,26 @@ class Renderer:
         return out
 
 
-_WORKER: dict[str, object] = {}
+@dataclass
+class _WorkerState:
+    renderer: Renderer
+    pose_fn: Callable[[float], tuple[NDArray, NDArray]] | None
+
+
+#: The pool worker's renderer and pose function, set once per process by _worker_init.
+_WORKER: list[_WorkerState] = []
 
 
 def _worker_init(world: World, camera: CameraModel, settings: RenderSettings | None,
                  pose_fn: Callable[[float], tuple[NDArray, NDArray]] | None) -> None:
     cv2.setNumThreads(1)  # one process per core; avoid oversubscription
-    _WORKER["renderer"] = Renderer(world, camera, settings)
-    _WORKER["pose_fn"] = pose_fn
+    _WORKER[:] = [_WorkerState(Renderer(world, camera, settings), pose_fn)]
 
 
 def _worker_render(job: tuple[int, NDArray, NDArray, float]) -> NDArray:
     i, c, rot, t = job
-    r = _WORKER["renderer"]
-    assert isinstance(r, Renderer)
-    return r.render(c, rot, frame_index=i, pose_fn=_WORKER["pose_fn"], time_s=t)  # type: ignore[arg-type]
+    state = _WORKER[0]
+    return state.renderer.render(c, rot, frame_index=i, pose_fn=state.pose_fn, time_s=t)
 
 
 def render_sequence(

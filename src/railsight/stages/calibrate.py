@@ -187,6 +187,7 @@ def calibrate_files(
     progress = progress or NullProgress()
     if model not in ("opencv", "fisheye"):
         raise ParameterError(f"unknown lens model {model!r}", hint="use --model opencv or --model fisheye")
+    lens: cal.LensModelName = "fisheye" if model == "fisheye" else "opencv"  # the CLI's string, checked above
     if not square_mm > 0:
         raise ParameterError(f"square size {square_mm} mm must be positive")
     cal.board_points(cols, rows, square_mm)  # validates the pattern
@@ -242,7 +243,7 @@ def calibrate_files(
     obj = cal.board_points(cols, rows, square_mm)
     img_pts = [found_corners[i].points for i in found_idx]
     robust = cal.calibrate_robust(
-        [obj] * len(img_pts), img_pts, (width, height), model=model, min_views=min_views, factor=outlier_factor  # type: ignore[arg-type]
+        [obj] * len(img_pts), img_pts, (width, height), model=lens, min_views=min_views, factor=outlier_factor
     )
     fit = robust.fit
     used = [found_idx[k] for k in robust.used]

@@ -72,7 +72,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -563,8 +563,8 @@ def _detect_targets(kf_dir: Path, models: list[Any], settings: Settings, progres
         mask_img = cv2.imread(str(kf_dir / "masks" / (Path(img.name).name + ".png")), cv2.IMREAD_GRAYSCALE)
         mask = mask_img > 127 if mask_img is not None and gray is not None and mask_img.shape == gray.shape else None
         if gray is not None:
-            # IMREAD_GRAYSCALE gives uint8, which OpenCV's stubs do not say.
-            for det in detect_aruco(cast("NDArray[np.uint8]", gray), spec.dictionary, mask=mask):
+            # IMREAD_GRAYSCALE gives uint8 (no copy here), which OpenCV's stubs do not say.
+            for det in detect_aruco(np.asarray(gray, dtype=np.uint8), spec.dictionary, mask=mask):
                 # OpenCV puts pixel centres at integers, COLMAP (whose model and
                 # keypoints these detections meet) at +0.5: shift into COLMAP's convention.
                 found.append((str(det.id), _Obs(m, img.image_id, img.name, det.center + COLMAP_PIXEL_OFFSET, "aruco")))

@@ -393,12 +393,12 @@ def _ortho_section(project: Project, det: _DetectData | None, width: int) -> _Se
     return sec
 
 
-def _bands(settings: Settings, det: _DetectData) -> list[tuple[float, float, str, str]]:
+def _bands(settings: Settings, det: _DetectData) -> list[tuple[float, float, str, str | None]]:
     """Tolerance bands as deviations: from report.gauge_bands_mm, else where detect's classes change."""
     if settings.report.gauge_bands_mm:
         il, al, ah, ih = settings.report.gauge_bands_mm
-        return [(al, ah, "tab:green", "ok"), (il, al, "tab:orange", "alert"), (ah, ih, "tab:orange", None),  # type: ignore[list-item]
-                (il - 100, il, "tab:red", "intervention"), (ih, ih + 100, "tab:red", None)]  # type: ignore[list-item]
+        return [(al, ah, "tab:green", "ok"), (il, al, "tab:orange", "alert"), (ah, ih, "tab:orange", None),
+                (il - 100, il, "tab:red", "intervention"), (ih, ih + 100, "tab:red", None)]
     dev = np.concatenate([d for _, _, _, d in det.gauge.values()]) if det.gauge else np.zeros(0)
     st = np.array(sum((s for _, _, s, _ in det.gauge.values()), []))
     if not len(dev) or not np.isfinite(dev).any():
@@ -408,7 +408,7 @@ def _bands(settings: Settings, det: _DetectData) -> list[tuple[float, float, str
         m = np.isin(st, kinds) & (np.sign(dev) == sign)
         return float(sign * np.min(np.abs(dev[m]))) if m.any() else None
 
-    bands: list[tuple[float, float, str, str]] = []
+    bands: list[tuple[float, float, str, str | None]] = []
     for sign in (1.0, -1.0):
         a, i = edge(("alert", "intervention"), sign), edge(("intervention",), sign)
         if a is not None:

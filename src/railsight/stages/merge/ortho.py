@@ -283,7 +283,7 @@ def mosaic_chunks(
                         if pair[1] == pair[0] + 1:
                             overlaps.setdefault(pair, _Overlap()).add(valid[k] & valid[m], col, row)
                 with_dsm = [c for c in cands if c.dsm is not None]
-                dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]  # type: ignore[arg-type]
+                dsms = [reader.read(dsm_path, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm if (dsm_path := c.dsm) is not None]
                 dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
                 dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores, transform)
                 n_o = int((src >= 0).sum())

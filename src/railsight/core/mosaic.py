@@ -11,11 +11,13 @@ together they cover the corridor).  A mosaic pixel takes the value of the chunk
 whose core holds the pixel centre (:func:`owner_raster`) where that chunk has
 data, else of another chunk that has data there, the one whose core is nearest
 first, else no data (:func:`select_sources`).  Pixels outside every core are no
-data.
+data (:class:`CoreIndex`, :func:`take_sources`).
 
 :func:`seam_check` measures how well two neighbours agree where both have data:
 their relative shift (phase correlation, refined to a small fraction of a pixel
-by ECC on the common valid area) and the median difference of their DSMs.
+by ECC on the common valid area) and the median difference of their DSMs,
+on a window around the middle of their common area (:class:`Overlap`,
+:func:`seam_of_windows`).
 """
 
 from __future__ import annotations
@@ -32,13 +34,21 @@ from numpy.typing import NDArray
 from railsight.errors import ProcessingError
 
 __all__ = [
+    "CoreIndex",
     "Grid",
+    "Overlap",
     "SeamCheck",
+    "add_neighbour_overlaps",
     "align_grids",
+    "no_seam",
     "owner_raster",
     "seam_check",
+    "seam_of_windows",
+    "seam_out_of_tolerance",
     "select_sources",
+    "take_sources",
     "tiles_over_cores",
+    "windows_hit",
 ]
 
 #: Grid positions may differ from whole pixels by this much (floating-point noise of the snapping).
@@ -358,3 +368,178 @@ def seam_check(
     e_mm = float(sx) * gsd_m * 1000.0
     n_mm = -float(sy) * gsd_m * 1000.0
     return SeamCheck(n, e_mm, n_mm, math.hypot(e_mm, n_mm), float(response), ecc, n_dz, dz)
+
+
+@dataclass
+class Overlap:
+    """Where two neighbouring chunks both have ortho data, gathered tile by tile: pixel count, box, centre.
+
+    Attributes
+    ----------
+    n
+        Pixels where both have data.
+    col0, row0, col1, row1
+        The box of those pixels in the mosaic grid (inclusive).
+    sum_col, sum_row
+        Sums of their columns and rows (for the centre).
+    """
+
+    n: int = 0
+    col0: int = 1 << 62
+    row0: int = 1 << 62
+    col1: int = -1
+    row1: int = -1
+    sum_col: float = 0.0
+    sum_row: float = 0.0
+
+    def add(self, both: NDArray[np.bool_], col: int, row: int) -> None:
+        """Add a tile's common pixels ``both``; the tile's top-left pixel is ``(col, row)``."""
+        rows, cols = np.nonzero(both)
+        if not len(rows):
+            return
+        self.n += len(rows)
+        self.col0, self.col1 = min(self.col0, col + int(cols.min())), max(self.col1, col + int(cols.max()))
+        self.row0, self.row1 = min(self.row0, row + int(rows.min())), max(self.row1, row + int(rows.max()))
+        self.sum_col += float(cols.sum()) + col * len(cols)
+        self.sum_row += float(rows.sum()) + row * len(rows)
+
+    def window(self, side: int) -> tuple[int, int, int, int]:
+        """``(col, row, w, h)``: the box of the common area, cut to ``side`` around its centre."""
+        cc, cr = int(self.sum_col / self.n), int(self.sum_row / self.n)
+        c0, c1 = max(self.col0, cc - side // 2), min(self.col1 + 1, cc + side // 2)
+        r0, r1 = max(self.row0, cr - side // 2), min(self.row1 + 1, cr + side // 2)
+        return c0, r0, c1 - c0, r1 - r0
+
+
+def add_neighbour_overlaps(
+    overlaps: dict[tuple[int, int], Overlap], ids: Sequence[int], valid: Sequence[NDArray[np.bool_]], col: int, row: int,
+) -> None:
+    """Add a tile's common pixels of each pair of neighbouring chunks (indices ``i``, ``i + 1``) to ``overlaps``.
+
+    Parameters
+    ----------
+    overlaps
+        Per pair ``(i, i + 1)``, its :class:`Overlap` so far (updated).
+    ids
+        Chunk indices of the tile's candidate rasters, ascending.
+    valid
+        Per candidate, ``(h, w)`` where it has data.
+    col, row
+        The tile's top-left pixel in the mosaic grid.
+    """
+    for k in range(len(ids) - 1):
+        for m in range(k + 1, len(ids)):
+            pair = (ids[k], ids[m])
+            if pair[1] == pair[0] + 1:
+                overlaps.setdefault(pair, Overlap()).add(valid[k] & valid[m], col, row)
+
+
+class CoreIndex:
+    """The chunks' core polygons, indexed to find the owner of each pixel of a window quickly.
+
+    Parameters
+    ----------
+    cores
+        The core polygons (shapely, project CRS), by chunk index; None for a chunk without one.
+        They are prepared in place (many ``contains`` tests).
+    """
+
+    def __init__(self, cores: Sequence[Any]) -> None:
+        import shapely
+
+        self.cores = cores
+        self.tree = shapely.STRtree([c if c is not None else shapely.Point() for c in cores])
+        for c in cores:
+            if c is not None:
+                shapely.prepare(c)
+
+    def owner(self, grid: Grid, col: int, row: int, width: int, height: int) -> NDArray[np.int32] | None:
+        """Per pixel of a window of ``grid``, the core that holds its centre (-1: none); None when no pixel has one."""
+        import shapely
+
+        box = shapely.box(*grid.window_bounds(col, row, width, height))
+        near = sorted(int(i) for i in self.tree.query(box, predicate="intersects"))
+        inside = [i for i in near if self.cores[i].contains(box)]
+        if inside:
+            return np.full((height, width), inside[0], np.int32)  # the window lies in one core: no rasterizing
+        owner = owner_raster(self.cores, near, grid.window_transform(col, row), (height, width))
+        return owner if (owner >= 0).any() else None
+
+
+def windows_hit(rects: NDArray[np.int64], col: int, row: int, width: int, height: int) -> NDArray[np.bool_]:
+    """Which of the rectangles ``(n, 4)`` ``[col0, row0, col1, row1)`` meet the window."""
+    return (rects[:, 0] < col + width) & (rects[:, 2] > col) & (rects[:, 1] < row + height) & (rects[:, 3] > row)
+
+
+def take_sources(
+    source: NDArray[np.int32], ids: Sequence[int], layers: Sequence[NDArray[Any]], background: NDArray[Any],
+) -> tuple[NDArray[Any], list[int]]:
+    """The mosaic window: each pixel from the layer of the chunk :func:`select_sources` chose, else ``background``.
+
+    Parameters
+    ----------
+    source
+        ``(h, w)`` chunk index per pixel (-1: no data).
+    ids
+        Chunk index of each layer.
+    layers
+        ``(h, w)`` or ``(bands, h, w)`` rasters of the chunks on the window.
+    background
+        The window without data, same shape as the layers (filled in place).
+
+    Returns
+    -------
+    window
+        The mosaic's window (a layer itself when it gives every pixel).
+    counts
+        Per layer, the pixels taken from it.
+    """
+    out = background
+    counts: list[int] = []
+    for i, layer in zip(ids, layers, strict=True):
+        sel = source == i
+        n = int(np.count_nonzero(sel))
+        if n == sel.size and layer.shape == out.shape and layer.dtype == out.dtype:
+            out = layer  # the whole window from one chunk: no copy
+        elif n:
+            np.copyto(out, layer, where=sel if layer.ndim == sel.ndim else sel[None])
+        counts.append(n)
+    return out, counts
+
+
+def seam_of_windows(
+    rgba_a: NDArray[np.uint8], rgba_b: NDArray[np.uint8], gsd_m: float,
+    dsm_a: NDArray[np.float32] | None = None, dsm_b: NDArray[np.float32] | None = None,
+    nodata_a: float = 0.0, nodata_b: float = 0.0,
+) -> SeamCheck:
+    """The seam check (:func:`seam_check`) of two chunks' RGBA windows (and DSM windows) on the same grid window.
+
+    Parameters
+    ----------
+    rgba_a, rgba_b
+        ``(4, h, w)`` orthos of the first and second chunk (alpha 0: no data).
+    gsd_m
+        Cell side (m).
+    dsm_a, dsm_b
+        ``(h, w)`` DSMs of the two chunks, or None (no height check).
+    nodata_a, nodata_b
+        Their no-data values.
+    """
+    valid = (rgba_a[3] > 0) & (rgba_b[3] > 0)
+    grey_a = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgba_a[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
+    grey_b = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgba_b[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
+    dsm_valid = None
+    if dsm_a is not None and dsm_b is not None:
+        dsm_valid = (dsm_a != nodata_a) & (dsm_b != nodata_b) & np.isfinite(dsm_a) & np.isfinite(dsm_b)
+    return seam_check(grey_a, grey_b, valid, gsd_m, dsm_a, dsm_b, dsm_valid)
+
+
+def no_seam() -> SeamCheck:
+    """The seam check of two chunks without common ground."""
+    return seam_check(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool), 1.0)
+
+
+def seam_out_of_tolerance(shift_mm: float, dz_median_mm: float | None, tolerance_m: float) -> bool:
+    """Whether a seam's shift or median height difference (mm) exceeds ``tolerance_m``."""
+    tol_mm = tolerance_m * 1000.0
+    return shift_mm > tol_mm or (dz_median_mm is not None and abs(dz_median_mm) > tol_mm)

@@ -14,15 +14,28 @@ import itertools
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from railsight.config import Settings
+from railsight.core.mosaic import (
+    CoreIndex,
+    Grid,
+    Overlap,
+    add_neighbour_overlaps,
+    align_grids,
+    no_seam,
+    seam_of_windows,
+    seam_out_of_tolerance,
+    select_sources,
+    take_sources,
+    tiles_over_cores,
+    windows_hit,
+)
 from railsight.errors import InputError, ParameterError, ProcessingError
 from railsight.io.atomic import atomic_dir
 from railsight.io.products.chunks import ChunkedRun
@@ -73,9 +86,8 @@ class _Chunk:
     dsm_px: int = 0
 
 
-def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[list[_Chunk], str, Any]:
+def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[list[_Chunk], str, Grid]:
     """The chunks whose ortho exists, checked to share one CRS, band layout and pixel grid."""
-    from railsight.core.mosaic import align_grids
     from railsight.io.rasters import RasterMeta, raster_meta
 
     chunks: list[_Chunk] = []
@@ -119,60 +131,156 @@ def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[li
     return chunks, metas[0].crs, grid
 
 
-@dataclass
-class _Overlap:
-    """Where two neighbouring chunks both have ortho data, gathered tile by tile: pixel count, box, centre."""
-
-    n: int = 0
-    col0: int = 1 << 62
-    row0: int = 1 << 62
-    col1: int = -1
-    row1: int = -1
-    sum_col: float = 0.0
-    sum_row: float = 0.0
-
-    def add(self, both: NDArray[np.bool_], col: int, row: int) -> None:
-        rows, cols = np.nonzero(both)
-        if not len(rows):
-            return
-        self.n += len(rows)
-        self.col0, self.col1 = min(self.col0, col + int(cols.min())), max(self.col1, col + int(cols.max()))
-        self.row0, self.row1 = min(self.row0, row + int(rows.min())), max(self.row1, row + int(rows.max()))
-        self.sum_col += float(cols.sum()) + col * len(cols)
-        self.sum_row += float(rows.sum()) + row * len(rows)
-
-    def window(self, side: int) -> tuple[int, int, int, int]:
-        """``(col, row, w, h)``: the box of the common area, cut to ``side`` around its centre."""
-        cc, cr = int(self.sum_col / self.n), int(self.sum_row / self.n)
-        c0, c1 = max(self.col0, cc - side // 2), min(self.col1 + 1, cc + side // 2)
-        r0, r1 = max(self.row0, cr - side // 2), min(self.row1 + 1, cr + side // 2)
-        return c0, r0, c1 - c0, r1 - r0
-
-
 #: Longest side of the window a seam is measured on (px): a few metres of track are plenty.
 SEAM_WINDOW_PX = 768
 
 
-def _seam(a: _Chunk, b: _Chunk, overlap: _Overlap, grid: Any, reader: Any) -> dict[str, Any]:
-    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_check`) around the middle of their common area."""
-    from railsight.core.mosaic import seam_check
-
+def _seam(a: _Chunk, b: _Chunk, overlap: Overlap, grid: Grid, reader: Any) -> dict[str, Any]:
+    """The seam check of two neighbouring chunks (:func:`railsight.core.mosaic.seam_of_windows`) around the middle of their common area."""
     out: dict[str, Any] = {"chunks": [a.index, b.index], "window": None}
     if overlap.n == 0:
-        return out | seam_check(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool), grid.gsd).as_dict()
+        return out | no_seam().as_dict()
     col, row, w, h = overlap.window(SEAM_WINDOW_PX)
     out["window"] = [int(col), int(row), int(w), int(h)]
     ra = reader.read(a.ortho, col - a.col, row - a.row, w, h)
     rb = reader.read(b.ortho, col - b.col, row - b.row, w, h)
-    valid = (ra[3] > 0) & (rb[3] > 0)
-    grey_a = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(ra[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
-    grey_b = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rb[:3], 0, 2)), cv2.COLOR_RGB2GRAY)
-    da = db = dv = None
+    da = db = None
     if a.dsm is not None and b.dsm is not None:
         da = reader.read(a.dsm, col - a.col, row - a.row, w, h, fill=a.dsm_nodata)[0]
         db = reader.read(b.dsm, col - b.col, row - b.row, w, h, fill=b.dsm_nodata)[0]
-        dv = (da != a.dsm_nodata) & (db != b.dsm_nodata) & np.isfinite(da) & np.isfinite(db)
-    return out | seam_check(grey_a, grey_b, valid, grid.gsd, da, db, dv).as_dict()
+    return out | seam_of_windows(ra, rb, grid.gsd, da, db, a.dsm_nodata, b.dsm_nodata).as_dict()
+
+
+def _seams(
+    chunks: list[_Chunk], overlaps: dict[tuple[int, int], Overlap], grid: Grid, reader: Any, tolerance_m: float, warnings: list[str],
+) -> list[dict[str, Any]]:
+    """The seam check of every pair of neighbouring chunks; a warning for each that cannot be measured or is beyond tolerance."""
+    seams = []
+    for a, b in itertools.pairwise(chunks):
+        if b.index != a.index + 1:
+            continue  # a chunk between them is missing: they are no neighbours
+        s = _seam(a, b, overlaps.get((a.index, b.index), Overlap()), grid, reader)
+        seams.append(s)
+        if s["shift_mm"] is None:
+            warnings.append(f"seam {a.ortho} | {b.ortho}: too little common ground to measure ({s['overlap_px']} px)")
+        elif seam_out_of_tolerance(s["shift_mm"], s["dz_median_mm"], tolerance_m):
+            warnings.append(
+                f"seam {a.ortho} | {b.ortho}: the chunks disagree by {s['shift_mm']:.0f} mm horizontally and "
+                f"{s['dz_median_mm'] if s['dz_median_mm'] is not None else float('nan'):.0f} mm in height "
+                f"(ortho.seam_tolerance_m {tolerance_m:g}); check their georeferencing (GCPs)"
+            )
+    return seams
+
+
+@dataclass
+class _Tally:
+    """What the tiles of the mosaic add up to."""
+
+    core_filled: NDArray[np.int64]  # per core: ortho pixels taken from another chunk
+    overlaps: dict[tuple[int, int], Overlap] = field(default_factory=dict)
+    tiles: int = 0
+    ortho_px: int = 0
+    dsm_px: int = 0
+    filled_px: int = 0
+
+
+def _mosaic_tile(
+    chunks: list[_Chunk], rects: NDArray[np.int64], cores: CoreIndex, grid: Grid, window: tuple[int, int, int, int], reader: Any, tally: _Tally,
+) -> tuple[NDArray[np.uint8], NDArray[np.float32]] | None:
+    """One tile of the mosaic's ortho and DSM, counted into ``tally``; None when it has no data."""
+    col, row, w, h = window
+    cands = [chunks[k] for k in np.nonzero(windows_hit(rects, col, row, w, h))[0]]
+    owner = cores.owner(grid, col, row, w, h) if cands else None
+    if owner is None:
+        return None
+    transform = grid.window_transform(col, row)
+    rgba = [reader.read(c.ortho, col - c.col, row - c.row, w, h) for c in cands]
+    valid = [r[3] > 0 for r in rgba]
+    src = select_sources(owner, [c.index for c in cands], valid, cores.cores, transform)
+    add_neighbour_overlaps(tally.overlaps, [c.index for c in cands], valid, col, row)
+    with_dsm = [c for c in cands if c.dsm is not None]
+    dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]
+    dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
+    dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores.cores, transform)
+    n_o, n_d = int((src >= 0).sum()), int((dsrc >= 0).sum())
+    if n_o == 0 and n_d == 0:
+        return None  # left sparse: no data
+    out, counts = take_sources(src, [c.index for c in cands], rgba, np.zeros((4, h, w), np.uint8))
+    dsm, dcounts = take_sources(dsrc, [c.index for c in with_dsm], dsms, np.full((h, w), DSM_NODATA, np.float32))
+    for c, n in zip(cands, counts, strict=True):
+        c.ortho_px += n
+    for c, n in zip(with_dsm, dcounts, strict=True):
+        c.dsm_px += n
+    tally.ortho_px += n_o
+    tally.dsm_px += n_d
+    filled = (src >= 0) & (src != owner)
+    if filled.any():
+        tally.core_filled += np.bincount(owner[filled], minlength=len(cores.cores))
+        tally.filled_px += int(np.count_nonzero(filled))
+    tally.tiles += 1
+    return out, dsm
+
+
+def _write_mosaic(
+    folder: Path, chunks: list[_Chunk], cores: Sequence[Any], grid: Grid, crs: str, tile: int, reader: Any,
+) -> tuple[_Tally, dict[str, float]]:
+    """Write ``ortho.tif`` and ``dsm.tif`` into ``folder`` tile by tile; what they add up to, and the seconds taken."""
+    from railsight.io.cog import CogWriter, RasterSpec
+
+    tiles = tiles_over_cores(grid, cores, tile)
+    index = CoreIndex(cores)
+    o_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], tile)
+    d_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 1, "float32", DSM_NODATA, ["gray"], tile)
+    rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
+    tally = _Tally(np.zeros(len(cores), np.int64))
+    t0 = time.time()
+    with CogWriter(folder / "ortho.tif", o_spec) as ortho_w, CogWriter(folder / "dsm.tif", d_spec) as dsm_w:
+        for window in tiles:
+            piece = _mosaic_tile(chunks, rects, index, grid, window, reader, tally)
+            if piece is not None:
+                ortho_w.write(window[0], window[1], piece[0])
+                dsm_w.write(window[0], window[1], piece[1])
+        t_tiles = time.time() - t0
+        tf = time.time()
+    return tally, {"tiles_s": t_tiles, "finish_cogs_s": time.time() - tf}
+
+
+def _report(
+    chunk_orthos: Sequence[Path], chunks: list[_Chunk], crs: str, grid: Grid, tally: _Tally, seams: list[dict[str, Any]], seconds: float,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The mosaic's summary and its ``ortho.json`` (the summary, sources and seams; timings and warnings added by the caller)."""
+    by_index = {c.index: c for c in chunks}
+    shifts = [s["shift_mm"] for s in seams if s["shift_mm"] is not None]
+    dzs = [abs(s["dz_median_mm"]) for s in seams if s["dz_median_mm"] is not None]
+    summary = {
+        "gsd_m": grid.gsd,
+        "width_px": grid.width,
+        "height_px": grid.height,
+        "chunks": len(chunk_orthos),
+        "chunks_missing": len(chunk_orthos) - len(chunks),
+        "tiles": tally.tiles,
+        "ortho_px": tally.ortho_px,
+        "filled_from_neighbours_px": tally.filled_px,
+        "seam_max_shift_mm": round(max(shifts), 1) if shifts else None,
+        "seam_max_dz_mm": round(max(dzs), 1) if dzs else None,
+        "seconds": round(seconds, 3),
+    }
+    report = {
+        **summary,
+        "crs": crs,
+        "transform": list(grid.transform)[:6],
+        "dsm_nodata": DSM_NODATA,
+        "dsm_px": tally.dsm_px,
+        "sources": [
+            {"chunk": i, "ortho": str(p), "present": i in by_index, "core_filled_from_neighbours_px": int(tally.core_filled[i]),
+             **({"offset_px": [by_index[i].col, by_index[i].row], "size_px": [by_index[i].width, by_index[i].height],
+                 "ortho_px": by_index[i].ortho_px, "dsm_px": by_index[i].dsm_px, "dsm": str(by_index[i].dsm) if by_index[i].dsm else None}
+                if i in by_index else {})}
+            for i, p in enumerate(chunk_orthos)
+        ],
+        "seams": seams,
+    }
+    return summary, report
 
 
 def mosaic_chunks(
@@ -221,8 +329,9 @@ def mosaic_chunks(
     InputError
         A chunk raster that is unreadable or not an ortho / DSM.
     """
-    from railsight.core.mosaic import owner_raster, select_sources, tiles_over_cores
-    from railsight.io.cog import CogWriter, RasterSpec
+    import rasterio
+
+    from railsight.io.cog import GDAL_CACHE_MB
     from railsight.io.rasters import WindowReader
 
     started = time.time()
@@ -235,141 +344,15 @@ def mosaic_chunks(
     chunks, crs, grid = _chunk_inputs(chunk_orthos, warnings)
     if abs(grid.gsd - cfg.gsd_m) > 1e-6 * cfg.gsd_m:
         warnings.append(f"the chunk orthos have a GSD of {grid.gsd:g} m, not ortho.gsd_m {cfg.gsd_m:g} m; the mosaic keeps theirs")
-    by_index = {c.index: c for c in chunks}
-    tile = cfg.tile_px
-    tiles = tiles_over_cores(grid, cores, tile)
-    import shapely
-
-    tree = shapely.STRtree([c if c is not None else shapely.Point() for c in cores])
-    for c in cores:
-        if c is not None:
-            shapely.prepare(c)  # many contains(tile) tests
-    o_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 4, "uint8", None, ["red", "green", "blue", "alpha"], tile)
-    d_spec = RasterSpec(grid.width, grid.height, grid.transform, crs, 1, "float32", DSM_NODATA, ["gray"], tile)
-    rects = np.array([[c.col, c.row, c.col + c.width, c.row + c.height] for c in chunks], np.int64)
-    ortho_px = dsm_px = filled_px = 0
-    overlaps: dict[tuple[int, int], _Overlap] = {}
-    core_filled = np.zeros(len(cores), np.int64)  # per core: ortho pixels taken from another chunk
-    written = 0
-    t0 = time.time()
-    import rasterio
-
-    from railsight.io.cog import GDAL_CACHE_MB
-
     # One bounded GDAL block cache for the reads too (its default is a share of the machine's memory).
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
-        with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w:
-            for col, row, w, h in tiles:
-                hit = (rects[:, 0] < col + w) & (rects[:, 2] > col) & (rects[:, 1] < row + h) & (rects[:, 3] > row)
-                cands = [chunks[k] for k in np.nonzero(hit)[0]]
-                if not cands:
-                    continue
-                transform = grid.window_transform(col, row)
-                box = shapely.box(*grid.window_bounds(col, row, w, h))
-                near = sorted(int(i) for i in tree.query(box, predicate="intersects"))
-                inside = [i for i in near if cores[i].contains(box)]
-                if inside:
-                    owner = np.full((h, w), inside[0], np.int32)  # the tile lies in one core: no rasterizing
-                else:
-                    owner = owner_raster(cores, near, transform, (h, w))
-                    if not (owner >= 0).any():
-                        continue
-                rgba = [reader.read(c.ortho, col - c.col, row - c.row, w, h) for c in cands]
-                valid = [r[3] > 0 for r in rgba]
-                src = select_sources(owner, [c.index for c in cands], valid, cores, transform)
-                for k in range(len(cands) - 1):
-                    for m in range(k + 1, len(cands)):
-                        pair = (cands[k].index, cands[m].index)
-                        if pair[1] == pair[0] + 1:
-                            overlaps.setdefault(pair, _Overlap()).add(valid[k] & valid[m], col, row)
-                with_dsm = [c for c in cands if c.dsm is not None]
-                dsms = [reader.read(c.dsm, col - c.col, row - c.row, w, h, fill=c.dsm_nodata)[0] for c in with_dsm]  # type: ignore[arg-type]
-                dvalid = [(d != c.dsm_nodata) & np.isfinite(d) for c, d in zip(with_dsm, dsms, strict=True)]
-                dsrc = select_sources(owner, [c.index for c in with_dsm], dvalid, cores, transform)
-                n_o = int((src >= 0).sum())
-                n_d = int((dsrc >= 0).sum())
-                if n_o == 0 and n_d == 0:
-                    continue  # left sparse: no data
-                out = np.zeros((4, h, w), np.uint8)
-                dsm = np.full((h, w), DSM_NODATA, np.float32)
-                for c, r in zip(cands, rgba, strict=True):
-                    sel = src == c.index
-                    n = int(np.count_nonzero(sel))
-                    if n == h * w:
-                        out = r
-                    elif n:
-                        np.copyto(out, r, where=sel[None])
-                    c.ortho_px += n
-                for c, d in zip(with_dsm, dsms, strict=True):
-                    sel = dsrc == c.index
-                    n = int(np.count_nonzero(sel))
-                    if n:
-                        np.copyto(dsm, d, where=sel)
-                    c.dsm_px += n
-                ortho_px += n_o
-                dsm_px += n_d
-                filled = (src >= 0) & (src != owner)
-                if filled.any():
-                    core_filled += np.bincount(owner[filled], minlength=len(cores))
-                    filled_px += int(np.count_nonzero(filled))
-                ortho_w.write(col, row, out)
-                dsm_w.write(col, row, dsm)
-                written += 1
-            t_tiles = time.time() - t0
-            tf = time.time()
-        t_finish = time.time() - tf
+        tally, timings = _write_mosaic(tmp, chunks, cores, grid, crs, cfg.tile_px, reader)
         ts = time.time()
-        seams = []
-        tol_mm = cfg.seam_tolerance_m * 1000.0
-        for a, b in itertools.pairwise(chunks):
-            if b.index != a.index + 1:
-                continue  # a chunk between them is missing: they are no neighbours
-            s = _seam(a, b, overlaps.get((a.index, b.index), _Overlap()), grid, reader)
-            seams.append(s)
-            if s["shift_mm"] is None:
-                warnings.append(f"seam {a.ortho} | {b.ortho}: too little common ground to measure ({s['overlap_px']} px)")
-                continue
-            if s["shift_mm"] > tol_mm or (s["dz_median_mm"] is not None and abs(s["dz_median_mm"]) > tol_mm):
-                warnings.append(
-                    f"seam {a.ortho} | {b.ortho}: the chunks disagree by {s['shift_mm']:.0f} mm horizontally and "
-                    f"{s['dz_median_mm'] if s['dz_median_mm'] is not None else float('nan'):.0f} mm in height "
-                    f"(ortho.seam_tolerance_m {cfg.seam_tolerance_m:g}); check their georeferencing (GCPs)"
-                )
-        t_seams = time.time() - ts
+        seams = _seams(chunks, tally.overlaps, grid, reader, cfg.seam_tolerance_m, warnings)
+        timings["seams_s"] = time.time() - ts
         write_quicklook(tmp / "ortho.tif", tmp / "quicklook.png", cfg.quicklook_px)
-        seconds = time.time() - started
-        shifts = [s["shift_mm"] for s in seams if s["shift_mm"] is not None]
-        dzs = [abs(s["dz_median_mm"]) for s in seams if s["dz_median_mm"] is not None]
-        summary = {
-            "gsd_m": grid.gsd,
-            "width_px": grid.width,
-            "height_px": grid.height,
-            "chunks": len(chunk_orthos),
-            "chunks_missing": len(chunk_orthos) - len(chunks),
-            "tiles": written,
-            "ortho_px": ortho_px,
-            "filled_from_neighbours_px": filled_px,
-            "seam_max_shift_mm": round(max(shifts), 1) if shifts else None,
-            "seam_max_dz_mm": round(max(dzs), 1) if dzs else None,
-            "seconds": round(seconds, 3),
-        }
-        report = {
-            **summary,
-            "crs": crs,
-            "transform": list(grid.transform)[:6],
-            "dsm_nodata": DSM_NODATA,
-            "dsm_px": dsm_px,
-            "sources": [
-                {"chunk": i, "ortho": str(p), "present": i in by_index, "core_filled_from_neighbours_px": int(core_filled[i]),
-                 **({"offset_px": [by_index[i].col, by_index[i].row], "size_px": [by_index[i].width, by_index[i].height],
-                     "ortho_px": by_index[i].ortho_px, "dsm_px": by_index[i].dsm_px, "dsm": str(by_index[i].dsm) if by_index[i].dsm else None}
-                    if i in by_index else {})}
-                for i, p in enumerate(chunk_orthos)
-            ],
-            "seams": seams,
-            "timings": {"tiles_s": round(t_tiles, 3), "finish_cogs_s": round(t_finish, 3), "seams_s": round(t_seams, 3)},
-            "warnings": warnings,
-        }
+        summary, report = _report(chunk_orthos, chunks, crs, grid, tally, seams, time.time() - started)
+        report |= {"timings": {k: round(v, 3) for k, v in timings.items()}, "warnings": warnings}
         (tmp / "ortho.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     names = ["ortho.tif", "dsm.tif", "quicklook.png", "ortho.json"]
     return [Path(out_dir) / n for n in names if (Path(out_dir) / n).is_file()], warnings, summary

@@ -480,3 +480,19 @@ def rms_3d(residuals: ArrayLike) -> float:
     """Root mean square length of 3-D residual vectors (``(n, 3)``), NaN when there are none."""
     v = np.asarray(residuals, dtype=np.float64).reshape(-1, 3)
     return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan
+
+
+def pooled_rms(rms_values: Sequence[float], counts: Sequence[int]) -> float:
+    """The RMS over the points of several groups, from each group's RMS and count (NaN when no points).
+
+    Parameters
+    ----------
+    rms_values
+        Each group's RMS.
+    counts
+        Each group's number of points, same order.
+    """
+    # Each group's sum of squares is its RMS squared times its count.
+    num = sum(r**2 * n for r, n in zip(rms_values, counts, strict=True))
+    den = sum(counts)
+    return math.sqrt(num / den) if den else math.nan

@@ -733,3 +733,8 @@ def _concat_gauge(a: GaugeTable, b: GaugeTable) -> GaugeTable:
         np.concatenate([a.gauge_mm, b.gauge_mm]), np.concatenate([a.deviation_mm, b.deviation_mm]),
         np.concatenate([a.status, b.status]),
     )
+
+
+def seam_offsets_abs_mm(seams: Sequence[SeamStats]) -> FloatArray:
+    """The absolute overlap median offsets (mm) of every matched rail at every seam, in seam order."""
+    return np.abs(np.concatenate([s.offsets_mm for s in seams])) if seams else np.zeros(0)

@@ -140,40 +140,63 @@ def merge_chunk_detections(
     ParameterError
         Chunks and cores differ in number, or neighbouring cores share no edge.
     """
-    from shapely.geometry import Polygon
-
     t0 = time.perf_counter()
     st = settings.detect
     out_dir = Path(out_dir)
     paths = [Path(p) for p in chunk_gpkgs]
-    for i, core in enumerate(cores):
-        if not isinstance(core, Polygon) or core.is_empty or not core.is_valid:
-            raise ParameterError(f"core {i}: not a valid polygon", hint="each chunk's core is a shapely Polygon in the project CRS")
-    if ortho is not None and not Path(ortho).is_file():
-        raise InputError(f"{ortho}: no such orthophoto", hint="give the merged ortho, or none for no quicklook")
+    _check_inputs(cores, ortho)
     chunks = [read_track_vectors(p, crs) for p in paths]
     res = sm.merge_detections(
         chunks, cores, path_xy, gauge_step_m=st.gauge_step_m, tolerance_m=st.seam_tolerance_m,
         link_gap_m=st.link_gap_m, taper_m=st.seam_taper_m,
     )
     vec = res.vectors
+    summary = _summary(paths, ortho, crs, settings, res)
+    with atomic_dir(out_dir) as tmp:
+        outputs = [out_dir / "rails.gpkg", out_dir / "detect.json"]
+        write_gpkg(tmp / "rails.gpkg", rails_layers(vec), crs)
+        if ortho is not None:
+            with OrthoReader(ortho, reproject_to=st.reproject_crs) as reader:
+                write_bytes_atomic(tmp / "quicklook.png", quicklook(reader, vec))
+            outputs.append(out_dir / "quicklook.png")
+        summary["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
+        write_json_atomic(tmp / "detect.json", summary)
+    tracks = summary["tracks"]
+    log.info("merged %d chunk(s): %d track(s), %d rail line(s), %d defect stretch(es)", len(paths), tracks, len(vec.rails), len(vec.defects))
+    brief = {"tracks": tracks, "track_length_m": round(summary["track_length_m"], 2), "defects": len(vec.defects), "seconds": summary["timings_s"]["total_s"]}
+    return StageResult(outputs, summary["warnings"], brief)
+
+
+def _check_inputs(cores: Sequence[Any], ortho: Path | None) -> None:
+    """Raise ``ParameterError`` for a core that is no valid polygon, ``InputError`` for a missing ortho."""
+    from shapely.geometry import Polygon
+
+    for i, core in enumerate(cores):
+        if not isinstance(core, Polygon) or core.is_empty or not core.is_valid:
+            raise ParameterError(f"core {i}: not a valid polygon", hint="each chunk's core is a shapely Polygon in the project CRS")
+    if ortho is not None and not Path(ortho).is_file():
+        raise InputError(f"{ortho}: no such orthophoto", hint="give the merged ortho, or none for no quicklook")
+
+
+def _summary(paths: list[Path], ortho: Path | None, crs: str, settings: Settings, res: sm.MergeResult) -> dict[str, Any]:
+    """``detect.json`` of the merge (without its timings): sources, tracks, gauge, seams, warnings and settings."""
+    st = settings.detect
+    vec = res.vectors
     warnings = list(res.warnings)
     if vec.defects:
         warnings.append(f"{len(vec.defects)} gauge defect stretch(es) out of tolerance for {settings.project.line_speed_kph:g} km/h")
     dev = np.asarray(vec.gauge.deviation_mm, float)
-    offs = np.abs(np.concatenate([s.offsets_mm for s in res.seams])) if res.seams else np.zeros(0)
-    tracks = len(res.members)
-    length = float(sum(line_length(c.coords) for c in vec.centerlines))
-    summary: dict[str, Any] = {
+    offs = sm.seam_offsets_abs_mm(res.seams)
+    return {
         "merged_from": [str(p) for p in paths],
         "ortho": str(ortho) if ortho is not None else None,
         "crs": crs,
         "method": st.method,
         "line_speed_kph": settings.project.line_speed_kph,
         "chunks": len(paths),
-        "tracks": tracks,
+        "tracks": len(res.members),
         "rail_lines": len(vec.rails),
-        "track_length_m": round(length, 3),
+        "track_length_m": round(float(sum(line_length(c.coords) for c in vec.centerlines)), 3),
         "gauge_points": int(dev.size),
         "gauge_deviation_mean_mm": _r(float(dev.mean()), 2) if dev.size else None,
         "gauge_deviation_max_abs_mm": _r(float(np.abs(dev).max()), 2) if dev.size else None,
@@ -185,15 +208,3 @@ def merge_chunk_detections(
         "warnings": warnings,
         "settings": st.model_dump(mode="json"),
     }
-    with atomic_dir(out_dir) as tmp:
-        outputs = [out_dir / "rails.gpkg", out_dir / "detect.json"]
-        write_gpkg(tmp / "rails.gpkg", rails_layers(vec), crs)
-        if ortho is not None:
-            with OrthoReader(ortho, reproject_to=st.reproject_crs) as reader:
-                write_bytes_atomic(tmp / "quicklook.png", quicklook(reader, vec))
-            outputs.append(out_dir / "quicklook.png")
-        summary["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
-        write_json_atomic(tmp / "detect.json", summary)
-    log.info("merged %d chunk(s): %d track(s), %d rail line(s), %d defect stretch(es)", len(paths), tracks, len(vec.rails), len(vec.defects))
-    brief = {"tracks": tracks, "track_length_m": round(length, 2), "defects": len(vec.defects), "seconds": summary["timings_s"]["total_s"]}
-    return StageResult(outputs, warnings, brief)

@@ -332,52 +332,15 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     plan = chunk_plan(project, settings)
     if plan is None:  # applies() said otherwise; the frames changed meanwhile
         raise ProcessingError("the corridor fits in one chunk now", hint="rerun 'railsight run'")
-    folder = project.stage_dir("chunks")
-    folder.mkdir(parents=True, exist_ok=True)
-    sweep_temporaries(folder)
-    videos = [str(project.resolve(v)) for v in settings.inputs.video]
-    write_json_atomic(project.root / PLAN, _plan_json(plan, settings, videos))
-    _write_cores(project, plan, settings)
-    names = {c.name for c in plan.mapped}
-    for entry in folder.iterdir():
-        if entry.is_dir() and _CHUNK_DIR.match(entry.name) and entry.name not in names:
-            shutil.rmtree(entry)  # a chunk of an earlier plan
-        elif entry.name.endswith(".lock") and entry.stem not in names:
-            entry.unlink(missing_ok=True)
+    _write_plan(project, settings, plan)
     tasks = _tasks(project, settings, plan)
     warnings: list[str] = _thin_control(project, settings, plan)
     scheduler = current_scheduler()
     log.info("chunks: %d to map (%d not mapped) on %s", len(tasks), len(plan.chunks) - len(tasks), scheduler.describe())
     progress.start(float(len(tasks)), f"{len(tasks)} chunks on {scheduler.describe()}")
-    by_index: dict[int, ChunkOutcome] = {}
-
-    def done(i: int, result: ChunkOutcome | TaskFailure) -> None:
-        by_index[tasks[i].index] = _outcome(result, tasks[i])
-        progress.advance(1.0)
-
-    map_tasks(run_chunk, tasks, threads_per_task=settings.chunks.threads, on_result=done)
-    outcomes: list[ChunkOutcome] = []
-    for c, (t0, t1) in zip(plan.chunks, plan.video_time_s, strict=True):
-        where = f"frames {c.first_frame}-{c.last_frame} ({t0:.1f}-{t1:.1f} s of video {c.video})"
-        if c.kind != "track":
-            outcomes.append(ChunkOutcome(c.index, c.name, "not_mapped", f"{where}: no GNSS position; not mapped"))
-        else:
-            o = by_index[c.index]
-            if o.status == "failed":
-                o.message = f"{where}: {o.message}"
-            outcomes.append(o)
-    for o in outcomes:
-        if o.status != "done":
-            warnings.append(f"chunk {o.name}: {o.message}")
-    summary_json = {
-        "chunks": [
-            {"index": o.index, "name": o.name, "status": o.status, "message": o.message, "exit_code": o.exit_code, "products": o.products}
-            for o in outcomes
-        ],
-        "mapped": sum(o.status == "done" for o in outcomes),
-        "failed": sum(o.status == "failed" for o in outcomes),
-        "not_mapped": sum(o.status == "not_mapped" for o in outcomes),
-    }
+    outcomes = _outcomes(plan, _map_chunks(tasks, settings, progress))
+    warnings.extend(f"chunk {o.name}: {o.message}" for o in outcomes if o.status != "done")
+    summary_json = _summary_json(outcomes)
     write_json_atomic(project.root / SUMMARY, summary_json)
     if summary_json["mapped"] == 0:
         raise ProcessingError(
@@ -394,6 +357,62 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     products = [project.stage_dir("chunks") / o.name / rel for o in outcomes if o.status == "done" for rel in o.products]
     outputs = [project.root / PLAN, project.root / CORES, project.root / SUMMARY, *products]
     return StageResult(outputs=outputs, warnings=warnings, summary=summary)
+
+
+def _write_plan(project: Project, settings: Settings, plan: ChunkPlan) -> None:
+    """Write ``plan.json`` and ``cores.gpkg``, and remove the chunk folders (and locks) of an earlier plan."""
+    folder = project.stage_dir("chunks")
+    folder.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(folder)
+    videos = [str(project.resolve(v)) for v in settings.inputs.video]
+    write_json_atomic(project.root / PLAN, _plan_json(plan, settings, videos))
+    _write_cores(project, plan, settings)
+    names = {c.name for c in plan.mapped}
+    for entry in folder.iterdir():
+        if entry.is_dir() and _CHUNK_DIR.match(entry.name) and entry.name not in names:
+            shutil.rmtree(entry)  # a chunk of an earlier plan
+        elif entry.name.endswith(".lock") and entry.stem not in names:
+            entry.unlink(missing_ok=True)
+
+
+def _map_chunks(tasks: list[ChunkTask], settings: Settings, progress: Progress) -> dict[int, ChunkOutcome]:
+    """Map the chunks on the current scheduler; their outcomes by chunk index."""
+    by_index: dict[int, ChunkOutcome] = {}
+
+    def done(i: int, result: ChunkOutcome | TaskFailure) -> None:
+        by_index[tasks[i].index] = _outcome(result, tasks[i])
+        progress.advance(1.0)
+
+    map_tasks(run_chunk, tasks, threads_per_task=settings.chunks.threads, on_result=done)
+    return by_index
+
+
+def _outcomes(plan: ChunkPlan, by_index: dict[int, ChunkOutcome]) -> list[ChunkOutcome]:
+    """Every chunk's outcome in plan order; a failed one's message says where in the video it lies."""
+    outcomes: list[ChunkOutcome] = []
+    for c, (t0, t1) in zip(plan.chunks, plan.video_time_s, strict=True):
+        where = f"frames {c.first_frame}-{c.last_frame} ({t0:.1f}-{t1:.1f} s of video {c.video})"
+        if c.kind != "track":
+            outcomes.append(ChunkOutcome(c.index, c.name, "not_mapped", f"{where}: no GNSS position; not mapped"))
+        else:
+            o = by_index[c.index]
+            if o.status == "failed":
+                o.message = f"{where}: {o.message}"
+            outcomes.append(o)
+    return outcomes
+
+
+def _summary_json(outcomes: list[ChunkOutcome]) -> dict[str, Any]:
+    """``chunks/summary.json``: each chunk's outcome and products, and the counts."""
+    return {
+        "chunks": [
+            {"index": o.index, "name": o.name, "status": o.status, "message": o.message, "exit_code": o.exit_code, "products": o.products}
+            for o in outcomes
+        ],
+        "mapped": sum(o.status == "done" for o in outcomes),
+        "failed": sum(o.status == "failed" for o in outcomes),
+        "not_mapped": sum(o.status == "not_mapped" for o in outcomes),
+    }
 
 
 def _inputs(project: Project, settings: Settings) -> list[Path]:

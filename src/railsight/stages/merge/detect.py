@@ -152,19 +152,27 @@ def merge_chunk_detections(
     )
     vec = res.vectors
     summary = _summary(paths, ortho, crs, settings, res)
-    with atomic_dir(out_dir) as tmp:
-        outputs = [out_dir / "rails.gpkg", out_dir / "detect.json"]
-        write_gpkg(tmp / "rails.gpkg", rails_layers(vec), crs)
-        if ortho is not None:
-            with OrthoReader(ortho, reproject_to=st.reproject_crs) as reader:
-                write_bytes_atomic(tmp / "quicklook.png", quicklook(reader, vec))
-            outputs.append(out_dir / "quicklook.png")
-        summary["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
-        write_json_atomic(tmp / "detect.json", summary)
+    outputs = _write(out_dir, vec, crs, ortho, st.reproject_crs, summary, t0)
     tracks = summary["tracks"]
     log.info("merged %d chunk(s): %d track(s), %d rail line(s), %d defect stretch(es)", len(paths), tracks, len(vec.rails), len(vec.defects))
     brief = {"tracks": tracks, "track_length_m": round(summary["track_length_m"], 2), "defects": len(vec.defects), "seconds": summary["timings_s"]["total_s"]}
     return StageResult(outputs, summary["warnings"], brief)
+
+
+def _write(
+    out_dir: Path, vec: sm.TrackVectors, crs: str, ortho: Path | None, reproject_crs: str | None, summary: dict[str, Any], t0: float,
+) -> list[Path]:
+    """Write ``rails.gpkg``, the quick look on ``ortho`` (if given) and ``detect.json`` (its timings added) into ``out_dir``."""
+    with atomic_dir(out_dir) as tmp:
+        outputs = [out_dir / "rails.gpkg", out_dir / "detect.json"]
+        write_gpkg(tmp / "rails.gpkg", rails_layers(vec), crs)
+        if ortho is not None:
+            with OrthoReader(ortho, reproject_to=reproject_crs) as reader:
+                write_bytes_atomic(tmp / "quicklook.png", quicklook(reader, vec))
+            outputs.append(out_dir / "quicklook.png")
+        summary["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
+        write_json_atomic(tmp / "detect.json", summary)
+    return outputs
 
 
 def _check_inputs(cores: Sequence[Any], ortho: Path | None) -> None:

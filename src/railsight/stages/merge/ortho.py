@@ -131,6 +131,21 @@ def _chunk_inputs(chunk_orthos: Sequence[Path], warnings: list[str]) -> tuple[li
     return chunks, metas[0].crs, grid
 
 
+def _checked_inputs(
+    chunk_orthos: Sequence[Path], cores: Sequence[Any], settings: Settings, warnings: list[str],
+) -> tuple[list[_Chunk], str, Grid]:
+    """The settings checked, and the chunks that have an ortho (:func:`_chunk_inputs`); a warning for a GSD other than ``ortho.gsd_m``."""
+    cfg = settings.ortho
+    if len(chunk_orthos) != len(cores):
+        raise ValueError(f"{len(chunk_orthos)} chunk orthos but {len(cores)} cores")
+    if cfg.tile_px % 16:
+        raise ParameterError(f"ortho.tile_px {cfg.tile_px}: must be a multiple of 16 (a GeoTIFF block)", hint="e.g. 512")
+    chunks, crs, grid = _chunk_inputs(chunk_orthos, warnings)
+    if abs(grid.gsd - cfg.gsd_m) > 1e-6 * cfg.gsd_m:
+        warnings.append(f"the chunk orthos have a GSD of {grid.gsd:g} m, not ortho.gsd_m {cfg.gsd_m:g} m; the mosaic keeps theirs")
+    return chunks, crs, grid
+
+
 #: Longest side of the window a seam is measured on (px): a few metres of track are plenty.
 SEAM_WINDOW_PX = 768
 
@@ -224,7 +239,12 @@ def _mosaic_tile(
 def _write_mosaic(
     folder: Path, chunks: list[_Chunk], cores: Sequence[Any], grid: Grid, crs: str, tile: int, reader: Any,
 ) -> tuple[_Tally, dict[str, float]]:
-    """Write ``ortho.tif`` and ``dsm.tif`` into ``folder`` tile by tile; what they add up to, and the seconds taken."""
+    """Write ``ortho.tif`` and ``dsm.tif`` into ``folder`` tile by tile; what they add up to, and the seconds taken.
+
+    Memory stays flat: only the windows of the chunks whose rasters meet the
+    tile being written are read, at most a few files are open at once, and the
+    two COGs are written block by block (:class:`railsight.io.cog.CogWriter`).
+    """
     from railsight.io.cog import CogWriter, RasterSpec
 
     tiles = tiles_over_cores(grid, cores, tile)
@@ -294,11 +314,7 @@ def mosaic_chunks(
     outside every core are no data.  The chunks must share one pixel grid
     (same CRS and GSD, cell edges in phase): no resampling.  For each pair of
     neighbouring chunks the seam check measures their shift and DSM height
-    difference where both have data.
-
-    Memory stays flat: only the windows of the chunks whose rasters meet the
-    tile being written are read, at most a few files are open at once, and the
-    two COGs are written block by block (:class:`railsight.io.cog.CogWriter`).
+    difference where both have data.  Memory stays flat (:func:`_write_mosaic`).
 
     Parameters
     ----------
@@ -336,14 +352,8 @@ def mosaic_chunks(
 
     started = time.time()
     cfg = settings.ortho
-    if len(chunk_orthos) != len(cores):
-        raise ValueError(f"{len(chunk_orthos)} chunk orthos but {len(cores)} cores")
-    if cfg.tile_px % 16:
-        raise ParameterError(f"ortho.tile_px {cfg.tile_px}: must be a multiple of 16 (a GeoTIFF block)", hint="e.g. 512")
     warnings: list[str] = []
-    chunks, crs, grid = _chunk_inputs(chunk_orthos, warnings)
-    if abs(grid.gsd - cfg.gsd_m) > 1e-6 * cfg.gsd_m:
-        warnings.append(f"the chunk orthos have a GSD of {grid.gsd:g} m, not ortho.gsd_m {cfg.gsd_m:g} m; the mosaic keeps theirs")
+    chunks, crs, grid = _checked_inputs(chunk_orthos, cores, settings, warnings)
     # One bounded GDAL block cache for the reads too (its default is a share of the machine's memory).
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), atomic_dir(out_dir) as tmp, WindowReader(max_open=8) as reader:
         tally, timings = _write_mosaic(tmp, chunks, cores, grid, crs, cfg.tile_px, reader)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -15,7 +14,14 @@ from railsight.core.metrics import pooled_rms, rms_3d
 from railsight.errors import InputError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.products.chunks import ChunkedRun
-from railsight.io.products.reconstruction import CHECKPOINT_COLUMNS, read_checkpoint_rows, read_summary, summary_number
+from railsight.io.products.reconstruction import (
+    CHECKPOINT_COLUMNS,
+    ReconstructionSummary,
+    read_checkpoint_rows,
+    read_summary,
+    summary_number,
+    write_summary,
+)
 from railsight.io.table import csv_text
 from railsight.pipeline import Progress, StageResult
 from railsight.project import Project
@@ -52,13 +58,14 @@ def merge(project: Project, settings: Settings, progress: Progress, run: Chunked
     ProjectError
         A mapped chunk's ``summary.json`` or ``checkpoints.csv`` is unreadable.
     """
+    located = _surveyed_points(project, settings)
     per_chunk, candidates = _read_chunks(project, run)
-    merged = _merge_checkpoints(candidates, _surveyed_points(project, settings), run.cores)
+    merged = _merge_checkpoints(candidates, located, run.cores)
     summary = _summary(per_chunk, merged)
     out_dir = project.stage_dir("reconstruction")
     with atomic_dir(out_dir) as tmp:
         (tmp / "checkpoints.csv").write_text(csv_text((*CHECKPOINT_COLUMNS, "chunk"), merged), encoding="utf-8")
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        write_summary(tmp, ReconstructionSummary(summary))
     return StageResult(outputs=[out_dir], warnings=[], summary={k: v for k, v in summary.items() if k != "per_chunk"})
 
 

@@ -83,7 +83,12 @@ def decode_only(video: Path) -> float:
 
 
 def ingest_once(root: Path, video: Path, nmea: Path) -> tuple[float, dict]:
-    project = create_project(root / "project", settings_for_inputs(video=[video], gnss=[nmea], crs=CRS), overwrite=True)
+    # The synthetic GNSS track is the camera's own path: the lever arm is zero, and said so
+    # (ingest refuses to guess one for a log without GCPs).
+    settings = settings_for_inputs(video=[video], gnss=[nmea], crs=CRS).with_overrides(
+        {"inputs.lever_arm_m.forward": 0.0, "inputs.lever_arm_m.right": 0.0, "inputs.lever_arm_m.up": 0.0}, source="bench_ingest"
+    )
+    project = create_project(root / "project", settings, overwrite=True)
     start = time.perf_counter()
     run_stage(stage_by_name("ingest"), project, project.settings(), force=True)
     seconds = time.perf_counter() - start

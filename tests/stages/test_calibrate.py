@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from railsight.core.calibration import FisheyeModel
+from railsight.core.calibration import FisheyeModel, find_corners
 from railsight.core.lens import CameraModel
 from railsight.errors import FormatError, InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.camera_json import CameraRecord, read_camera_json, record_from_dict, write_camera_json
@@ -102,13 +102,19 @@ def test_fisheye_on_real_photos(real_photos: list[Path], tmp_path: Path) -> None
 def test_fisheye_fit_lands_on_the_lens_from_any_set_of_views(real_photos: list[Path], real_result: CalibrateResult, tmp_path: Path) -> None:
     # A mis-linked corner grid (found from two threads at once) once sent the
     # fisheye fit to fx = -44529 in CI; every window of 8 views must land near
-    # the pinhole fx, and two runs on the same photos must agree exactly.
+    # the pinhole fx, and the corner grids found before and after those fits
+    # must be the same, to the last bit.
+    def grids() -> list[np.ndarray | None]:
+        found = [find_corners(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), 6, 5) for p in real_photos]
+        return [None if c is None else c.points for c in found]
+
+    before = grids()
     fx_pinhole = real_result.record.camera.fx
     for start in range(0, len(real_photos) - 7, 2):
         res = calibrate_files(real_photos[start : start + 8], 6, 5, SQUARE_MM, tmp_path / f"fish{start}.json", model="fisheye", preview_path=None)
         assert abs(res.record.camera.fx / fx_pinhole - 1) < 0.03, (start, res.record.camera.fx, fx_pinhole)
-    again = calibrate_files(real_photos, 6, 5, SQUARE_MM, tmp_path / "again.json", preview_path=None)
-    assert again.record.camera == real_result.record.camera
+    after = grids()
+    assert all(a is not None and b is not None and np.array_equal(a, b) for a, b in zip(before, after, strict=True))
 
 
 def test_wrong_pattern(real_photos: list[Path], tmp_path: Path) -> None:

@@ -67,9 +67,9 @@ from railsight.errors import ProcessingError, RailsightError
 from railsight.io.atomic import write_bytes_atomic, write_json_atomic
 from railsight.io.gpkg import line_layer, write_gpkg
 from railsight.io.products.chunks import CHUNK_JSON, CORES, PLAN, SUMMARY, ChunkStatus
+from railsight.io.products.frames import FRAMES_CSV
 from railsight.pipeline import (
     CHUNK_STAGES,
-    FRAMES,
     Progress,
     Stage,
     StageResult,
@@ -264,7 +264,7 @@ def _write_cores(project: Project, plan: ChunkPlan, settings: Settings) -> Any:
 
 
 def _tasks(project: Project, settings: Settings, plan: ChunkPlan) -> list[ChunkTask]:
-    frames_lines = (project.root / FRAMES).read_bytes().splitlines(keepends=True)
+    frames_lines = (project.root / FRAMES_CSV).read_bytes().splitlines(keepends=True)
     header, rows = frames_lines[0], frames_lines[1:]
     ingest_json = (project.root / INGEST_JSON).read_bytes() if (project.root / INGEST_JSON).is_file() else b"{}\n"
     tasks = []
@@ -277,7 +277,7 @@ def _tasks(project: Project, settings: Settings, plan: ChunkPlan) -> list[ChunkT
         files = {
             "railsight.yaml": settings_to_yaml(cs).encode(),
             CHUNK_JSON: (json.dumps(meta, indent=2) + "\n").encode(),
-            FRAMES: b"".join([header, *rows[r0 : r1 + 1]]),
+            FRAMES_CSV: b"".join([header, *rows[r0 : r1 + 1]]),
             INGEST_JSON: ingest_json,
         }
         summary = {"slice_of": os.path.relpath(project.root / "ingest", root), "frames": [c.first_frame, c.last_frame]}
@@ -423,7 +423,7 @@ def _inputs(project: Project, settings: Settings) -> list[Path]:
 
 
 def _applies(project: Project, settings: Settings) -> str | None:
-    if not (project.root / FRAMES).is_file():
+    if not (project.root / FRAMES_CSV).is_file():
         return "no ingest/frames.csv (no GNSS, or ingest not run): the video is mapped whole"
     if chunk_plan(project, settings) is None:
         return f"the corridor fits in one chunk (chunks.length_m {settings.chunks.length_m:g} m): mapped whole"
@@ -435,7 +435,7 @@ STAGE = Stage(
     folder="chunks",
     section="chunks",
     after=("calibrate", "ingest"),
-    reads=("calibration/camera.json", FRAMES, INGEST_JSON),
+    reads=("calibration/camera.json", FRAMES_CSV, INGEST_JSON),
     inputs=_inputs,
     run=run,
     applies=_applies,

@@ -40,8 +40,6 @@ STAGE_MODULES: tuple[str, ...] = ("calibrate", "ingest", "chunks", "keyframes", 
 _MODULE_PATHS = {"chunks": "railsight.chunked"}
 #: The stages run in every chunk of a project mapped in chunks, in order.
 CHUNK_STAGES = ("keyframes", "reconstruct", "ortho", "detect")
-#: Where the chunk plan reads the camera path (project-relative).
-FRAMES = FRAMES_CSV
 
 
 class Progress(Protocol):
@@ -171,7 +169,7 @@ def chunk_plan(project: Project, settings: Settings) -> ChunkPlan | None:
     A project is chunked when its camera path needs more than one chunk of
     ``chunks.length_m`` (:func:`railsight.core.chunking.plan_corridor`).
     """
-    path = project.root / FRAMES
+    path = project.root / FRAMES_CSV
     if not path.is_file() or (project.root / CHUNK_JSON).is_file():
         return None  # no positions yet, or a chunk itself (never cut again)
     st = path.stat()

@@ -433,6 +433,9 @@ class DetectSettings(_Section):
     workers: int = Field(0, ge=0, le=64, description="threads working on blocks in parallel (each reads its own blocks); 0: one per CPU core (at most 4); 1: none")
     max_gsd_m: float = Field(0.03, gt=0, description="refuse orthos coarser than this (m/px): a rail head must span 2 px or more")
     reproject_crs: str | None = Field(None, description="read an ortho in a geographic or non-metric CRS reprojected to this projected CRS (EPSG:XXXX); null: refuse it")
+    debug_centre: tuple[float, float] | None = Field(
+        None, description="debug.png: world x, y (the ortho's CRS) of the centre of its window; null: the middle of the first track found, else of the first rail, else of the ortho's data"
+    )
 
     @field_validator("tolerances")
     @classmethod

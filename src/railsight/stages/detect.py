@@ -66,6 +66,7 @@ from railsight.core.track_params import (
 from railsight.core.track_vectors import track_vectors
 from railsight.errors import InputError, ParameterError, ProjectError
 from railsight.io.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
+from railsight.io.detect_panel import debug_panel
 from railsight.io.geotiff import OrthoReader
 from railsight.io.gpkg import read_polygons
 from railsight.io.rails_gpkg import quicklook, write_rails_gpkg
@@ -709,164 +710,6 @@ def vectors_of(res: DetectionResult) -> sm.TrackVectors:
     return track_vectors(res.tracks, res.deviation_mm, res.status, res.defects)
 
 
-# --------------------------------------------------------------------------- the debug panel
-
-
-def _debug_centre(reader: OrthoReader, res: DetectionResult) -> NDArray[np.float64]:
-    """Where to look: the middle of the first track, else of the first unpaired rail, else of the ortho's data."""
-    if res.tracks:
-        c = res.tracks[0].centerline
-        return np.asarray(c[len(c) // 2], float)
-    if res.unpaired:
-        c = res.unpaired[0].centre
-        return np.asarray(c[len(c) // 2], float)
-    _, valid, scale = reader.read_overview(512)
-    ys, xs = np.nonzero(valid)
-    if xs.size == 0:
-        xs, ys = np.array([valid.shape[1] / 2]), np.array([valid.shape[0] / 2])
-    i = int(np.argmin(np.hypot(xs - xs.mean(), ys - ys.mean())))
-    t = reader.info.transform
-    col, row = (xs[i] + 0.5) * scale, (ys[i] + 0.5) * scale
-    return np.array([t.a * col + t.b * row + t.c, t.d * col + t.e * row + t.f])
-
-
-def debug_panel(
-    reader: OrthoReader, res: DetectionResult, st: DetectSettings, centre: NDArray[np.float64] | None = None, tile_px: int = 360,
-) -> bytes:
-    """PNG bytes of one panel of every step of the chain on a window of the ortho (``--debug``).
-
-    The window is ``st.window_m`` square (one Hough window) around ``centre``
-    (world coordinates; default: the middle of the first track found, else
-    of the first rail, else of the data).  Tiles: the ortho, the
-    bootstrapped training labels, the classification (track probability),
-    the grey image Canny runs on, Canny, the dilation, the Hough lines after
-    the slope constraint, the lines passing eq. 7 with their rail points,
-    and the final rails (detected pieces over the ortho).  Each is drawn at
-    the resolution the chain works at.
-    """
-    info = reader.info
-    factor = _layout(st, info.gsd_m).factor
-    gsd = info.gsd_m * factor
-    centre = _debug_centre(reader, res) if centre is None else np.asarray(centre, float)
-    win = _debug_window(reader, res, st, centre, factor)
-    h, w = win.valid.shape
-    scale = tile_px / max(h, w)
-    lab = np.full((h, w, 3), 128, np.uint8)
-    lab[win.labels == 0] = (30, 30, 30)
-    lab[win.labels == 1] = (60, 220, 60)
-    hough = _upscaled(win.dilated.astype(np.uint8) * 110, w, h, scale)
-    eq7 = _upscaled(win.edges.astype(np.uint8) * 90, w, h, scale)
-    for rec in win.trace:
-        _draw_hough_lines(hough, rec["lines"], (255, 60, 60), scale, tile_px)
-        _draw_hough_lines(eq7, rec["thick"], (60, 160, 255), scale, tile_px)
-        for x, y in rec["points"]:
-            cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
-    final = _upscaled(win.rgb, w, h, scale)
-    inv = ~info.transform
-    for trk in res.tracks:
-        for rail, colour in ((trk.left, (235, 40, 40)), (trk.right, (40, 90, 235))):
-            _draw_world_line(final, rail.centre, colour, inv, win.origin, factor, scale)
-    for piece in res.unpaired:
-        _draw_world_line(final, piece.centre, (250, 220, 0), inv, win.origin, factor, scale)
-
-    def tile(img: NDArray[Any], title: str) -> NDArray[np.uint8]:
-        return _framed(_upscaled(img, w, h, scale), title, tile_px)
-
-    tiles = [
-        tile(win.rgb, f"1 ortho ({gsd * 100:.1f} cm, {st.window_m:g} m)"),
-        tile(lab, "2 training labels (bootstrap)" if res.info.get("training") != "polygons" else "2 bootstrap labels (polygons used)"),
-        tile(win.prob, "3 classification: P(track)"),
-        tile(win.grey, "4 grey (Canny input)"),
-        tile(win.edges.astype(np.uint8) * 255, f"5 Canny ({st.canny_low}/{st.canny_high})"),
-        tile(win.dilated.astype(np.uint8) * 255, f"6 dilation ({st.dilate_px} px x{st.dilate_iterations})"),
-        _framed(hough, "7 Hough after slope constraint", tile_px),
-        _framed(eq7, "8 eq. 7: lines kept, rail points", tile_px),
-        _framed(final, "9 final rails (left red, right blue, unpaired yellow)", tile_px),
-    ]
-    panel = np.vstack([np.hstack([*tiles[i : i + 3]]) for i in range(0, 9, 3)])
-    ok, data = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-    if not ok:  # pragma: no cover - OpenCV always encodes PNG
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
-
-
-@dataclass
-class _DebugWindow:
-    """One window of the chain's images (chain resolution) for the debug panel."""
-
-    origin: tuple[int, int]  # full-resolution (col, row) of the window's top-left pixel
-    rgb: NDArray[np.uint8]
-    valid: NDArray[np.bool_]
-    labels: NDArray[np.int8]
-    prob: NDArray[np.uint8]
-    grey: NDArray[np.uint8]
-    edges: NDArray[np.bool_]
-    dilated: NDArray[np.bool_]
-    trace: list[dict[str, Any]]
-
-
-def _debug_window(reader: OrthoReader, res: DetectionResult, st: DetectSettings, centre: NDArray[np.float64], factor: int) -> _DebugWindow:
-    """The chain run on one Hough window around ``centre`` (world), every step's image kept."""
-    info = reader.info
-    gsd = info.gsd_m * factor
-    inv = ~info.transform
-    col = inv.a * centre[0] + inv.b * centre[1] + inv.c
-    row = inv.d * centre[0] + inv.e * centre[1] + inv.f
-    side = max(16, int(round(st.window_m / gsd))) * factor
-    c0, r0 = int(round(col - side / 2)), int(round(row - side / 2))
-    rgb_full, valid_full = reader.read(c0, r0, side, side)
-    rgb_full, valid_full = rc.fill_small_gaps(rgb_full, valid_full, _gap_px(st, info.gsd_m))
-    rgb, valid = _downsample(rgb_full, valid_full, factor)
-    params = track_params(st)
-    labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap)
-    trace: list[dict[str, Any]] = []
-    if res.classifier is not None:
-        im = _chain_images(rgb, valid, res.classifier, gsd, st)
-        prob, blur, edges, dil = im["prob"], im["grey"], im["edges"], im["dilated"]
-        rc.window_segments(dil, edges, rc.gradient(blur), gsd, params.hough, oriented=st.method != "paper", trace=trace)
-    else:
-        prob = blur = np.zeros(valid.shape, np.uint8)
-        edges = dil = np.zeros(valid.shape, bool)
-    return _DebugWindow((c0, r0), rgb, valid, labels, prob, blur, edges, dil, trace)
-
-
-def _upscaled(img: NDArray[Any], w: int, h: int, scale: float) -> NDArray[np.uint8]:
-    """A window image (grey or RGB) as RGB, enlarged by ``scale`` (nearest neighbour)."""
-    im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-    return np.asarray(cv2.resize(im, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
-
-
-def _framed(img: NDArray[np.uint8], title: str, tile_px: int) -> NDArray[np.uint8]:
-    """A panel tile: the image under a title bar, on white."""
-    out = np.full((tile_px + 22, tile_px, 3), 255, np.uint8)
-    out[22 : 22 + img.shape[0], : img.shape[1]] = img
-    cv2.putText(out, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return out
-
-
-def _draw_hough_lines(base: NDArray[np.uint8], lines: NDArray[np.float64], colour: tuple[int, int, int], scale: float, tile_px: int) -> None:
-    """Draw ``(ρ, θ)`` lines (window pixels) across a tile enlarged by ``scale``."""
-    for rho, th in np.asarray(lines, float).reshape(-1, 2):
-        a, b = math.cos(th), math.sin(th)
-        x0, y0 = rho * a * scale, rho * b * scale
-        L = 2 * tile_px
-        p0 = (int(round((x0 - L * b) * 16)), int(round((y0 + L * a) * 16)))
-        p1 = (int(round((x0 + L * b) * 16)), int(round((y0 - L * a) * 16)))
-        cv2.line(base, p0, p1, colour, 1, cv2.LINE_AA, shift=4)
-
-
-def _draw_world_line(
-    base: NDArray[np.uint8], xy: NDArray[np.float64], colour: tuple[int, int, int], inv: Any, origin: tuple[int, int],
-    factor: int, scale: float,
-) -> None:
-    """Draw a world polyline on a window tile (window top-left ``origin`` at full resolution, chain ``factor``, ``scale``)."""
-    c0, r0 = origin
-    cols = (inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - c0) / factor - 0.5
-    rows = (inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - r0) / factor - 0.5
-    pts = (np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale], axis=1) * 16).round().astype(np.int32)
-    cv2.polylines(base, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
-
-
 def _summary(res: DetectionResult, settings: DetectSettings, line_speed_kph: float, source: Path) -> dict[str, Any]:
     gauges = np.concatenate(res.deviation_mm) if res.deviation_mm else np.zeros(0)
     return {
@@ -901,7 +744,7 @@ def write_outputs(
     js = write_json_atomic(out_dir / "detect.json", _summary(res, settings, line_speed_kph, reader.path))
     out = [gpkg, png, js]
     if debug:
-        out.append(write_bytes_atomic(out_dir / "debug.png", debug_panel(reader, res, settings)))
+        out.append(write_bytes_atomic(out_dir / "debug.png", debug_panel(reader, res, settings, track_params(settings))))
     return out
 
 
@@ -919,7 +762,7 @@ def detect_file(
     """``railsight detect --ortho ANY.tif -o OUT_DIR``: detection on any georeferenced orthophoto.
 
     With ``debug``, also ``debug.png``: every step of the chain on one
-    window of the ortho (:func:`debug_panel`).
+    window of the ortho (:func:`railsight.io.detect_panel.debug_panel`).
 
     Raises
     ------

@@ -5,18 +5,15 @@ tools write: its colours inverted (heads darker than the ballast) in plain
 3-band without alpha and with the outside painted as ground (no no-data
 anywhere), or 16-bit holding only 12 bits.  Both must give the track at the
 issue's figures.  Then: detect.json records what each step kept, a setting
-that loses the rails is named in the warning, and ``--debug`` writes the
-panel of every step.
+that loses the rails is named in the warning (``--debug``'s panel of every
+step: tests/stages/test_detect_debug.py).
 """
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyogrio.raw
 import pytest
@@ -101,20 +98,3 @@ def test_detect_json_records_each_step_and_the_warning_names_the_lost_one(corrid
     # A head width far from the rails' own: no track, and the warning names the setting.
     res = detect_file(path, tmp_path / "wide", Settings(detect=DetectSettings(rail_head_width_m=0.16)))
     assert any("no track found" in w and "detect.rail_head_width_m" in w for w in res.warnings), res.warnings
-
-
-def test_cli_debug_writes_the_panel_of_every_step(corridor, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    img, transform, _ = corridor
-    path = write_geotiff(tmp_path / "o.tif", img, transform, CRS)
-    res = subprocess.run(
-        [sys.executable, "-m", "railsight", "detect", "--ortho", str(path), "-o", str(tmp_path / "out"), "--debug"],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert res.returncode == 0, res.stderr
-    panel = cv2.imread(str(tmp_path / "out" / "debug.png"))
-    assert panel is not None and panel.shape[0] == 3 * (360 + 22) and panel.shape[1] == 3 * 360
-    # Every tile shows something (none is a blank of one colour).
-    for r in range(3):
-        for c in range(3):
-            tile = panel[r * 382 + 22 : (r + 1) * 382, c * 360 : (c + 1) * 360]
-            assert tile.std() > 3.0, (r, c)

@@ -319,14 +319,15 @@ def _chain_tiles(
     titles = [
         f"{n} {name}: Canny input", f"{n + 1} {name}: Canny ({st.canny_low}/{st.canny_high})",
         f"{n + 2} {name}: dilation ({st.dilate_px} px x{st.dilate_iterations})", f"{n + 3} {name}: Hough, slope kept",
-        f"{n + 4} {name}: eq. 7 thickness kept", f"{n + 5} {name}: final Hough segments",
+        f"{n + 4} {name}: eq. 7 thickness kept", f"{n + 5} {name}: final Hough on rail points",
     ]
     if run is None:
         return [_framed(_note(tile_px, none), t, "", tile_px) for t in titles]
     s = run.stats
     hough = _upscaled(run.dilated.astype(np.uint8) * 110, w, h, scale)
     eq7 = _upscaled(run.edges.astype(np.uint8) * 90, w, h, scale)
-    segs = _upscaled(run.grey, w, h, scale)
+    # The final Hough runs on the rail points eq. 7 kept: its tile shows them (grey) under the segments (red).
+    points = np.zeros((h, w), np.uint8)
     n_slope = n_thick = n_pts = 0
     for rec in run.trace:
         _draw_hough_lines(hough, rec["lines"], (255, 60, 60), scale, tile_px)
@@ -336,6 +337,8 @@ def _chain_tiles(
         n_pts += len(rec["points"])
         for x, y in rec["points"]:
             cv2.circle(eq7, (int((x + 0.5) * scale), int((y + 0.5) * scale)), max(1, int(scale / 2)), (255, 230, 0), -1)
+            points[int(y), int(x)] = 150
+    segs = _upscaled(points, w, h, scale)
     for sg in run.segments:
         p0 = (int(round((sg.p0[0] + 0.5) * scale * 16)), int(round((sg.p0[1] + 0.5) * scale * 16)))
         p1 = (int(round((sg.p1[0] + 0.5) * scale * 16)), int(round((sg.p1[1] + 0.5) * scale * 16)))
@@ -353,7 +356,19 @@ def _chain_tiles(
         _upscaled(run.grey, w, h, scale), _upscaled(run.edges.astype(np.uint8) * 255, w, h, scale),
         _upscaled(run.dilated.astype(np.uint8) * 255, w, h, scale), hough, eq7, segs,
     ]
+    kept = [run.grey.any(), run.edges.any(), run.dilated.any(), n_slope > 0, n_thick > 0, len(run.segments) > 0]
+    for im, k in zip(imgs, kept, strict=True):
+        if not k:  # say so: a black tile could be a drawing fault
+            _say(im, "nothing kept: the rails were lost at this step or before")
     return [_framed(im, t, sub, tile_px) for im, t, sub in zip(imgs, titles, subs, strict=True)]
+
+
+def _say(img: NDArray[np.uint8], text: str) -> None:
+    """Write ``text`` across the middle of a tile's image."""
+    for i, ln in enumerate(_wrap(text, 40)):
+        org = (8, img.shape[0] // 2 + 16 * i)
+        cv2.putText(img, ln, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, ln, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 200, 60), 1, cv2.LINE_AA)
 
 
 def _final_rails(win: _DebugWindow, res: _Detection, inv: Any, scale: float, tile_px: int) -> NDArray[np.uint8]:

@@ -401,7 +401,8 @@ def _steps_text(res: _Detection, st: DetectSettings, tile_px: int) -> NDArray[np
     steps: dict[str, Any] = res.info.get("steps", {})
     lines = [f"method {st.method}; training {res.info.get('training', '-')}"]
     if "head_axis_rgb" in res.info:
-        lines.append("colour axis " + " ".join(f"{v:+.2f}" for v in res.info["head_axis_rgb"]))
+        used = "" if _uses_axis(res, st) else " (unused: paper)"
+        lines.append("colour axis " + " ".join(f"{v:+.2f}" for v in res.info["head_axis_rgb"]) + used)
     lines += [f"{k}: {v:g}" if isinstance(v, (int, float)) else f"{k}: {v}" for k, v in steps.items()]
     for wtext in res.warnings[:1]:
         lines.append("")

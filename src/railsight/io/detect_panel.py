@@ -400,6 +400,8 @@ def _steps_text(res: _Detection, st: DetectSettings, tile_px: int) -> NDArray[np
     """``detect.json``'s step counts and the first warning, as text."""
     steps: dict[str, Any] = res.info.get("steps", {})
     lines = [f"method {st.method}; training {res.info.get('training', '-')}"]
+    if st.method == "paper":  # its Hough threshold scales with the block, the panel's with the window
+        lines.append("(detect: one Hough per block; here: this window)")
     if "head_axis_rgb" in res.info:
         used = "" if _uses_axis(res, st) else " (unused: paper)"
         lines.append("colour axis " + " ".join(f"{v:+.2f}" for v in res.info["head_axis_rgb"]) + used)

@@ -252,6 +252,7 @@ def iter_frames(
     on_error: Callable[[str], None] | None = None,
     gray_top: float = 0.0,
     gray_lazy: bool = False,
+    fast_decode: bool = False,
 ) -> Iterator[VideoFrame]:
     """Decode a video's frames in presentation order with their times.
 
@@ -278,6 +279,10 @@ def iter_frames(
         Hand out ``gray`` as a zero-argument callable that makes the image
         (holding the decoded frame until then), so that a consumer can
         downscale in another thread while decoding goes on.
+    fast_decode
+        Skip H.264's in-loop deblocking filter (see :class:`FrameSource`):
+        about a quarter less decoding, for frames that are only downscaled
+        (motion) or not looked at (times).
 
     Yields
     ------
@@ -290,7 +295,7 @@ def iter_frames(
         The file cannot be opened or has no video stream.
     """
     path = Path(path)
-    source = FrameSource(path, threads=threads, stream_origin=True)
+    source = FrameSource(path, threads=threads, stream_origin=True, fast_decode=fast_decode)
     try:
         size = None
         if gray_width is not None:
@@ -328,6 +333,7 @@ def scan_video(
     gray_pairs_every: int | None = None,
     gray_top: float = 0.0,
     gray_lazy: bool = False,
+    fast_decode: bool = False,
 ) -> FrameScan:
     """Decode a whole video: every frame's time, and gray images of every ``gray_every``-th frame.
 
@@ -358,6 +364,9 @@ def scan_video(
     gray_lazy
         With ``on_gray``: hand it a zero-argument callable that makes the
         image instead of the image (see :func:`iter_frames`).
+    fast_decode
+        Skip the deblocking filter (see :func:`iter_frames`); frame times are
+        the same either way.
 
     Returns
     -------
@@ -382,7 +391,7 @@ def scan_video(
         want = lambda i: i % every == 0  # noqa: E731
     if gray_lazy and on_gray is None:
         raise ValueError("gray_lazy needs on_gray")
-    for fr in iter_frames(path, gray_width, want, threads, errors.append, gray_top, gray_lazy):
+    for fr in iter_frames(path, gray_width, want, threads, errors.append, gray_top, gray_lazy, fast_decode):
         times.append(fr.time_s)
         if fr.gray is not None:
             if on_gray is not None:
@@ -476,7 +485,10 @@ class FrameSource:
     Times count from the first decoded frame, or with ``stream_origin``
     from the stream's declared start (:func:`iter_frames`, ingest's
     ``video_time_s``); ``threads`` lets FFmpeg decode with frame and slice
-    threads.  A decoding error ends the range: :attr:`error` says so and
+    threads; ``fast_decode`` skips H.264's in-loop deblocking filter (the
+    pixels then drift from the encoder's within a group of pictures: for
+    images that are only downscaled or not used, never for key frames).
+    A decoding error ends the range: :attr:`error` says so and
     :attr:`error_kind` names the exception.
     """
 
@@ -489,6 +501,7 @@ class FrameSource:
         seek: bool = True,
         threads: bool = True,
         stream_origin: bool = False,
+        fast_decode: bool = False,
     ) -> None:
         self.path = path
         self.start = start
@@ -502,6 +515,7 @@ class FrameSource:
         self.error_kind: str | None = None  # the exception that stopped decoding
         self._threads = threads
         self._stream_origin = stream_origin
+        self._fast = fast_decode
         self.released = 0
         self.seeked = False
         self.seek_warning: str | None = None
@@ -530,6 +544,10 @@ class FrameSource:
         stream = self._container.streams.video[0]
         if self._threads:
             stream.thread_type = "AUTO"
+        if self._fast:
+            # H.264's deblocking filter is a large share of decoding and shapes edges at the scale
+            # of a block; frames that are only downscaled for motion measurement do not need it.
+            stream.codec_context.options = {"skip_loop_filter": "all"}
         tb = stream.time_base
         if self._stream_origin and stream.start_time is not None and tb:
             self._start = float(stream.start_time * tb)

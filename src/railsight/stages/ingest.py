@@ -405,6 +405,8 @@ def _ingest_videos(
             info=info,
             gray_top=top,
             gray_lazy=meter is not None,
+            # Times and downscaled motion images only: the deblocking filter is not needed.
+            fast_decode=True,
         )
         warnings.extend(scan.warnings)
         track = pending.result()

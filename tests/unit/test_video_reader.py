@@ -113,3 +113,29 @@ def test_no_frames_is_an_input_error(tmp_path: Path) -> None:
     assert "\n" not in str(exc.value)
     with pytest.raises(InputError, match="no such video"):
         probe_video(tmp_path / "missing.mp4")
+
+
+def test_fast_decode_same_times_near_same_gray(tmp_path: Path) -> None:
+    # x264's veryfast keeps the deblocking filter (ultrafast turns it off); crf 23 as io.video writes.
+    path = tmp_path / "deblock.mp4"
+    n, w, h = 40, 320, 192
+    rng = np.random.default_rng(3)
+    tex = (rng.random((h // 8 + 1, (w + 4 * n) // 8 + 1)) * 255).astype(np.uint8).repeat(8, 0).repeat(8, 1)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30, options={"preset": "veryfast", "crf": "23"})
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        for i in range(n):
+            img = np.ascontiguousarray(tex[:h, 4 * i : 4 * i + w])
+            for p in s.encode(av.VideoFrame.from_ndarray(np.dstack([img] * 3), format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    # At a quarter of the width, as ingest measures motion (320 px of 1280-1920).
+    full = scan_video(path, gray_width=w // 4)
+    fast = scan_video(path, gray_width=w // 4, fast_decode=True)
+    assert np.array_equal(full.times_s, fast.times_s) and len(fast) == n
+    diffs = [np.abs(full.gray[i].astype(int) - fast.gray[i].astype(int)) for i in range(n)]
+    assert max(float(d.max()) for d in diffs) > 0  # the filter was skipped
+    # ... and the picture stays the same one: the drift grows through a group of pictures (measured 0.2 to
+    # 0.5 grey levels over these 40 frames; 2.5-2.8 at the end of the demo's and bench_ingest's 250).
+    assert max(float(d.mean()) for d in diffs) < 1.0

@@ -139,3 +139,19 @@ def test_fast_decode_same_times_near_same_gray(tmp_path: Path) -> None:
     # ... and the picture stays the same one: the drift grows through a group of pictures (measured 0.2 to
     # 0.5 grey levels over these 40 frames; 2.5-2.8 at the end of the demo's and bench_ingest's 250).
     assert max(float(d.mean()) for d in diffs) < 1.0
+
+
+def test_scan_through_an_open_source(cfr: Path) -> None:
+    from railsight.io.video_reader import FrameSource
+
+    source = FrameSource(cfr, stream_origin=True)
+    assert source.info == probe_video(cfr)
+    scan = scan_video(cfr, gray_width=32, gray_every=3, source=source)
+    plain = scan_video(cfr, gray_width=32, gray_every=3)
+    assert np.array_equal(scan.times_s, plain.times_s) and scan.info == plain.info
+    assert sorted(scan.gray) == sorted(plain.gray) and all(np.array_equal(scan.gray[i], plain.gray[i]) for i in plain.gray)
+    used = FrameSource(cfr, stream_origin=True)
+    used.get(0)
+    with pytest.raises(ValueError, match="unread"):
+        scan_video(cfr, source=used)
+    used.close()

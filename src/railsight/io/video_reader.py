@@ -176,31 +176,35 @@ def probe_video(path: str | os.PathLike[str]) -> VideoInfo:
         Missing file, not a video, or no video stream.
     """
     path = Path(path)
-    container = _open(path)
-    with container:
-        stream = container.streams.video[0]
-        ctx = stream.codec_context
-        tb = stream.time_base
-        start = float(stream.start_time * tb) if stream.start_time is not None and tb else 0.0
-        if stream.duration is not None and tb:
-            duration = float(stream.duration * tb)
-        elif container.duration:
-            duration = container.duration / 1e6
-        else:
-            duration = float("nan")
-        rate = stream.average_rate
-        created = stream.metadata.get("creation_time") or container.metadata.get("creation_time")
-        return VideoInfo(
-            path=path,
-            width=int(ctx.width),
-            height=int(ctx.height),
-            frame_count=int(stream.frames or 0),
-            duration_s=duration,
-            fps=float(rate) if rate else float("nan"),
-            codec=str(ctx.name),
-            creation_time=_parse_creation_time(created),
-            start_s=start,
-        )
+    with _open(path) as container:
+        return _info_of(path, container)
+
+
+def _info_of(path: Path, container: Any) -> VideoInfo:
+    """The :class:`VideoInfo` of an open PyAV container (header fields only, no decoding)."""
+    stream = container.streams.video[0]
+    ctx = stream.codec_context
+    tb = stream.time_base
+    start = float(stream.start_time * tb) if stream.start_time is not None and tb else 0.0
+    if stream.duration is not None and tb:
+        duration = float(stream.duration * tb)
+    elif container.duration:
+        duration = container.duration / 1e6
+    else:
+        duration = float("nan")
+    rate = stream.average_rate
+    created = stream.metadata.get("creation_time") or container.metadata.get("creation_time")
+    return VideoInfo(
+        path=path,
+        width=int(ctx.width),
+        height=int(ctx.height),
+        frame_count=int(stream.frames or 0),
+        duration_s=duration,
+        fps=float(rate) if rate else float("nan"),
+        codec=str(ctx.name),
+        creation_time=_parse_creation_time(created),
+        start_s=start,
+    )
 
 
 def gray_size(width: int, height: int, target_width: int) -> tuple[int, int]:
@@ -253,6 +257,7 @@ def iter_frames(
     gray_top: float = 0.0,
     gray_lazy: bool = False,
     fast_decode: bool = False,
+    source: FrameSource | None = None,
 ) -> Iterator[VideoFrame]:
     """Decode a video's frames in presentation order with their times.
 
@@ -283,6 +288,11 @@ def iter_frames(
         Skip H.264's in-loop deblocking filter (see :class:`FrameSource`):
         about a quarter less decoding, for frames that are only downscaled
         (motion) or not looked at (times).
+    source
+        An unread ``FrameSource(path, stream_origin=True, ...)`` of the
+        file, opened by the caller for its :attr:`FrameSource.info` (saves
+        opening the file twice: each open probes the stream); its own
+        ``threads`` and ``fast_decode`` apply.  It is closed at the end.
 
     Yields
     ------
@@ -295,7 +305,10 @@ def iter_frames(
         The file cannot be opened or has no video stream.
     """
     path = Path(path)
-    source = FrameSource(path, threads=threads, stream_origin=True, fast_decode=fast_decode)
+    if source is None:
+        source = FrameSource(path, threads=threads, stream_origin=True, fast_decode=fast_decode)
+    elif source.times or not source.stream_origin:
+        raise ValueError("iter_frames needs an unread FrameSource with stream_origin=True")
     try:
         size = None
         if gray_width is not None:
@@ -334,6 +347,7 @@ def scan_video(
     gray_top: float = 0.0,
     gray_lazy: bool = False,
     fast_decode: bool = False,
+    source: FrameSource | None = None,
 ) -> FrameScan:
     """Decode a whole video: every frame's time, and gray images of every ``gray_every``-th frame.
 
@@ -367,6 +381,9 @@ def scan_video(
     fast_decode
         Skip the deblocking filter (see :func:`iter_frames`); frame times are
         the same either way.
+    source
+        An unread frame source of the file (see :func:`iter_frames`); its
+        :attr:`FrameSource.info` is used when ``info`` is None.
 
     Returns
     -------
@@ -379,7 +396,8 @@ def scan_video(
         No frame could be decoded, or the file cannot be opened.
     """
     path = Path(path)
-    info = info if info is not None else probe_video(path)
+    if info is None:
+        info = source.info if source is not None else probe_video(path)
     errors: list[str] = []
     every = max(1, int(gray_every))
     times: list[float] = []
@@ -391,7 +409,7 @@ def scan_video(
         want = lambda i: i % every == 0  # noqa: E731
     if gray_lazy and on_gray is None:
         raise ValueError("gray_lazy needs on_gray")
-    for fr in iter_frames(path, gray_width, want, threads, errors.append, gray_top, gray_lazy, fast_decode):
+    for fr in iter_frames(path, gray_width, want, threads, errors.append, gray_top, gray_lazy, fast_decode, source):
         times.append(fr.time_s)
         if fr.gray is not None:
             if on_gray is not None:
@@ -485,7 +503,8 @@ class FrameSource:
     Times count from the first decoded frame, or with ``stream_origin``
     from the stream's declared start (:func:`iter_frames`, ingest's
     ``video_time_s``); ``threads`` lets FFmpeg decode with frame and slice
-    threads; ``fast_decode`` skips H.264's in-loop deblocking filter (the
+    threads; :attr:`info` is the file's :func:`probe_video` (read from the
+    same open file); ``fast_decode`` skips H.264's in-loop deblocking filter (the
     pixels then drift from the encoder's within a group of pictures: for
     images that are only downscaled or not used, never for key frames).
     A decoding error ends the range: :attr:`error` says so and
@@ -514,7 +533,7 @@ class FrameSource:
         self.error: str | None = None
         self.error_kind: str | None = None  # the exception that stopped decoding
         self._threads = threads
-        self._stream_origin = stream_origin
+        self.stream_origin = stream_origin
         self._fast = fast_decode
         self.released = 0
         self.seeked = False
@@ -541,6 +560,8 @@ class FrameSource:
 
     def _open(self) -> None:
         self._container = _open(self.path)
+        # Read before decoding starts, as probe_video does.
+        self.info = _info_of(self.path, self._container)
         stream = self._container.streams.video[0]
         if self._threads:
             stream.thread_type = "AUTO"
@@ -549,7 +570,7 @@ class FrameSource:
             # of a block; frames that are only downscaled for motion measurement do not need it.
             stream.codec_context.options = {"skip_loop_filter": "all"}
         tb = stream.time_base
-        if self._stream_origin and stream.start_time is not None and tb:
+        if self.stream_origin and stream.start_time is not None and tb:
             self._start = float(stream.start_time * tb)
         self._stream = stream
         self.width = int(stream.codec_context.width)

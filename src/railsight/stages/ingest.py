@@ -381,33 +381,39 @@ def _ingest_videos(
     progress: Progress, warnings: list[str], count_gcps: Callable[[], int] = lambda: 0,
 ) -> list[_VideoResult]:
     """Decode each video, find its clock offset, and place its frames on the track."""
-    from railsight.io.video_reader import probe_video
+    from railsight.io.video_reader import FrameSource
 
     results: list[_VideoResult] = []
     next_frame, next_clip = 0, 0
     for path in videos:
-        info = probe_video(path)
-        gpsu = gnss.gopro_clock(path)
-        # A clock known to a frame (GPSU, a sharp hand-set value) needs no image at all: times only.
-        frame_s = 1.0 / info.fps if math.isfinite(info.fps) and info.fps > 0 else 0.0
-        sharp_manual = cfg.clock_offset_s is not None and cfg.clock_offset_sigma_s <= frame_s
-        need_motion = gpsu is None and not sharp_manual
-        progress.start(info.frame_count or None, f"decoding {path.name}")
-        every, top, fraction = motion_sampling(info, cfg)
-        # Downscaling runs in the meter's worker (gray_lazy), beside the decoder.
-        meter = MotionMeter(fraction, pairs_every=every) if need_motion else None
-        scan = scan_video(
-            path,
-            gray_width=cfg.motion_width if need_motion else None,
-            gray_pairs_every=every,
-            progress=progress.advance,
-            on_gray=meter.add if meter is not None else None,
-            info=info,
-            gray_top=top,
-            gray_lazy=meter is not None,
-            # Times and downscaled motion images only: the deblocking filter is not needed.
-            fast_decode=True,
-        )
+        # One open for the probe and the decoding (each open probes the stream: about a frame's decoding).
+        # Times and downscaled motion images only: the deblocking filter is not needed.
+        source = FrameSource(path, stream_origin=True, fast_decode=True)
+        try:
+            info = source.info
+            gpsu = gnss.gopro_clock(path)
+            # A clock known to a frame (GPSU, a sharp hand-set value) needs no image at all: times only.
+            frame_s = 1.0 / info.fps if math.isfinite(info.fps) and info.fps > 0 else 0.0
+            sharp_manual = cfg.clock_offset_s is not None and cfg.clock_offset_sigma_s <= frame_s
+            need_motion = gpsu is None and not sharp_manual
+            progress.start(info.frame_count or None, f"decoding {path.name}")
+            every, top, fraction = motion_sampling(info, cfg)
+            # Downscaling runs in the meter's worker (gray_lazy), beside the decoder.
+            meter = MotionMeter(fraction, pairs_every=every) if need_motion else None
+            scan = scan_video(
+                path,
+                gray_width=cfg.motion_width if need_motion else None,
+                gray_pairs_every=every,
+                progress=progress.advance,
+                on_gray=meter.add if meter is not None else None,
+                info=info,
+                gray_top=top,
+                gray_lazy=meter is not None,
+                source=source,
+            )
+        except BaseException:
+            source.close()  # scan_video closes it once it started
+            raise
         warnings.extend(scan.warnings)
         track = pending.result()
         motion = meter.result_with_yaw() if meter is not None else None

@@ -10,7 +10,9 @@ Usage::
 
     python benchmarks/bench_ingest.py [--seconds 10] [--workdir DIR] [--repeat 2]
 
-Prints the decode time, the ingest time and their ratio.
+Prints the decode time, the ingest time and their ratio (wall clock: the
+target), then the same for the process's CPU time (all threads), which a
+shared machine's load disturbs far less than the wall clock.
 """
 
 from __future__ import annotations
@@ -71,28 +73,28 @@ def make_inputs(root: Path, seconds: float) -> tuple[Path, Path]:
     return video, nmea
 
 
-def decode_only(video: Path) -> float:
-    """Seconds PyAV needs to decode every frame (threaded, as ingest does)."""
-    start = time.perf_counter()
+def decode_only(video: Path) -> tuple[float, float]:
+    """Seconds PyAV needs to decode every frame (threaded, as ingest does): wall clock and process CPU."""
+    start, cpu = time.perf_counter(), time.process_time()
     with av.open(str(video)) as c:
         stream = c.streams.video[0]
         stream.thread_type = "AUTO"
         for _ in c.decode(stream):
             pass
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
-def ingest_once(root: Path, video: Path, nmea: Path) -> tuple[float, dict]:
+def ingest_once(root: Path, video: Path, nmea: Path) -> tuple[float, dict, float]:
     # The synthetic GNSS track is the camera's own path: the lever arm is zero, and said so
     # (ingest refuses to guess one for a log without GCPs).
     settings = settings_for_inputs(video=[video], gnss=[nmea], crs=CRS).with_overrides(
         {"inputs.lever_arm_m.forward": 0.0, "inputs.lever_arm_m.right": 0.0, "inputs.lever_arm_m.up": 0.0}, source="bench_ingest"
     )
     project = create_project(root / "project", settings, overwrite=True)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     run_stage(stage_by_name("ingest"), project, project.settings(), force=True)
-    seconds = time.perf_counter() - start
-    return seconds, project.manifest().get("ingest").summary  # type: ignore[union-attr]
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return seconds, project.manifest().get("ingest").summary, cpu  # type: ignore[union-attr]
 
 
 def main() -> None:
@@ -111,8 +113,10 @@ def main() -> None:
             decodes.append(decode_only(video))
             runs.append(ingest_once(root, video, nmea))
         # Medians: the machine is shared and noisy; interleaving makes both sides suffer alike.
-        decode = float(np.median(decodes))
+        decode = float(np.median([d[0] for d in decodes]))
         ingest = float(np.median([r[0] for r in runs]))
+        decode_cpu = float(np.median([d[1] for d in decodes]))
+        ingest_cpu = float(np.median([r[2] for r in runs]))
         summary = runs[0][1]
     frames = summary["frames"]
     err_ms = (summary["clock_offset_s"] - T0) * 1000
@@ -121,6 +125,7 @@ def main() -> None:
     print(f"ingest:            {ingest:.2f} s ({frames / ingest:.0f} fps), clock offset error {err_ms:+.1f} ms "
           f"(sigma {summary['clock_sigma_s'] * 1000:.1f} ms)")
     print(f"ratio ingest / decode: {ingest / decode:.3f} (target <= 1.2)")
+    print(f"CPU s (all threads): decode {decode_cpu:.2f}, ingest {ingest_cpu:.2f}, ratio {ingest_cpu / decode_cpu:.3f}")
 
 
 if __name__ == "__main__":

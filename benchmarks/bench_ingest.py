@@ -126,6 +126,8 @@ def main() -> None:
           f"(sigma {summary['clock_sigma_s'] * 1000:.1f} ms)")
     print(f"ratio ingest / decode: {ingest / decode:.3f} (target <= 1.2)")
     print(f"CPU s (all threads): decode {decode_cpu:.2f}, ingest {ingest_cpu:.2f}, ratio {ingest_cpu / decode_cpu:.3f}")
+    load = Path("/proc/loadavg")
+    print(f"load: {' '.join(load.read_text().split()[:3]) if load.is_file() else 'n/a'}")
 
 
 if __name__ == "__main__":

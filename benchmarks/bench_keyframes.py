@@ -25,7 +25,9 @@ the frames): the corridor's frames repeated ``--seek-repeat`` times at
 ``--seek-gop`` frames (x264's default is 250), and the last ``--seek-fraction``
 of it decoded by the stage's frame source through a seek to the IDR before
 it, and from the video's start (frames before the range dropped), alternating;
-medians and their ratio.  ``--seek-only`` skips the first comparison.
+medians and their ratio.  ``--seek-only`` skips the first comparison,
+``--no-seek`` the seek figure.  CPU seconds (all threads) are printed beside
+the wall-clock medians: a shared machine's load disturbs them far less.
 """
 
 from __future__ import annotations
@@ -43,16 +45,16 @@ import cv2
 import numpy as np
 
 
-def decode_only(path: Path) -> tuple[float, int]:
-    """Seconds to decode every frame of ``path`` (FFmpeg threads, as the stage), and the frame count."""
-    t = time.perf_counter()
+def decode_only(path: Path) -> tuple[float, int, float]:
+    """Seconds to decode every frame of ``path`` (FFmpeg threads, as the stage), the frame count, and the process's CPU seconds."""
+    t, cpu = time.perf_counter(), time.process_time()
     n = 0
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type = "AUTO"
         for _ in c.decode(s):
             n += 1
-    return time.perf_counter() - t, n
+    return time.perf_counter() - t, n, time.process_time() - cpu
 
 
 def _video_size(path: Path) -> tuple[int, int, float]:
@@ -160,6 +162,7 @@ def main() -> None:
     ap.add_argument("--speed-kph", type=float, default=10.0, help="speed of the simulated corridor (no CAMPAIGN_DIR)")
     ap.add_argument("--length-m", type=float, default=20.0, help="length of the simulated corridor (no CAMPAIGN_DIR)")
     ap.add_argument("--seek-only", action="store_true", help="only the seek figure")
+    ap.add_argument("--no-seek", action="store_true", help="skip the seek figure")
     ap.add_argument("--seek-repeat", type=int, default=4, help="the corridor's frames this many times over (seek figure)")
     ap.add_argument("--seek-gop", type=int, default=30, help="frames from one IDR frame to the next (seek figure)")
     ap.add_argument("--seek-fraction", type=float, default=0.2, help="the last part of the video decoded (seek figure)")
@@ -183,14 +186,19 @@ def main() -> None:
     video, camera = _as_1080p(camp, work)
     settings = settings_for_inputs(video=[video], camera=camera)
     project = create_project(work / "project", settings)
-    _, frames = decode_only(video)  # warm the file cache
+    _, frames, _ = decode_only(video)  # warm the file cache
     dec: list[float] = []
     stage: list[float] = []
+    dec_cpu: list[float] = []
+    stage_cpu: list[float] = []
     for _ in range(max(1, args.runs)):
-        dec.append(decode_only(video)[0])
-        t = time.perf_counter()
+        wall, _, cpu = decode_only(video)
+        dec.append(wall)
+        dec_cpu.append(cpu)
+        t, cpu = time.perf_counter(), time.process_time()
         run_stage(STAGE, project, settings, force=True)
         stage.append(time.perf_counter() - t)
+        stage_cpu.append(time.process_time() - cpu)
     info = json.loads((project.root / "keyframes/keyframes.json").read_text())
     _, _, fps = _video_size(video)
     t_dec, t_kf = statistics.median(dec), statistics.median(stage)
@@ -199,7 +207,12 @@ def main() -> None:
     print("decode only (PyAV), s:  " + "  ".join(f"{x:.2f}" for x in dec) + f"   median {t_dec:.2f}")
     print("keyframes stage, s:     " + "  ".join(f"{x:.2f}" for x in stage) + f"   median {t_kf:.2f}")
     print(f"ratio keyframes / decode (medians): {t_kf / t_dec:.2f}  (target <= 1.5)")
-    seek_figure(_long_video(camp, work, args.seek_repeat, args.seek_gop), args.seek_fraction, args.runs)
+    # CPU seconds of all threads: far less disturbed by a shared machine's load than the wall clock.
+    c_dec, c_kf = statistics.median(dec_cpu), statistics.median(stage_cpu)
+    print(f"CPU s (all threads, medians): decode {c_dec:.2f}, keyframes {c_kf:.2f}, ratio {c_kf / c_dec:.2f}")
+    print(f"load: {' '.join(Path('/proc/loadavg').read_text().split()[:3]) if Path('/proc/loadavg').is_file() else 'n/a'}")
+    if not args.no_seek:
+        seek_figure(_long_video(camp, work, args.seek_repeat, args.seek_gop), args.seek_fraction, args.runs)
 
 
 if __name__ == "__main__":

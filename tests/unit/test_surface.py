@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from railsight.core.surface import (
     GroundGrid,
@@ -13,6 +14,8 @@ from railsight.core.surface import (
     grid_ground,
     locate_rail_edge,
     rail_top_heights,
+    savgol_interp,
+    theil_sen,
     track_axis,
 )
 
@@ -172,3 +175,28 @@ def test_sleeper_level_ignores_points_standing_far_above_the_ground() -> None:
     stations = np.arange(1.0, 30.0, 2.0)
     tops = rail_top_heights(s, d, z, stations, ground, 0.7175, 0.072, 0.18, 2.0, level_percentile=85.0)
     assert np.all(np.abs(tops - 0.18) < 0.01), tops
+
+
+def test_savgol_interp_matches_scipy_ends_included() -> None:
+    # The stage's own Savitzky-Golay (it spares the import of scipy.signal) must smooth as SciPy's does.
+    from scipy.signal import savgol_filter
+
+    rng = np.random.default_rng(3)
+    for n, window, order in [(5, 5, 2), (12, 7, 2), (40, 33, 2), (333, 9, 1), (21, 3, 1)]:
+        x = rng.normal(0.0, 50.0, (n, 2)) + 3.3e5  # UTM-sized values, as the camera centres
+        np.testing.assert_allclose(savgol_interp(x, window, order), savgol_filter(x, window, order, axis=0, mode="interp"),
+                                   rtol=0, atol=1e-8)
+        np.testing.assert_allclose(savgol_interp(x[:, 0], window, order), savgol_filter(x[:, 0], window, order, mode="interp"),
+                                   rtol=0, atol=1e-8)
+
+
+def test_theil_sen_matches_scipy() -> None:
+    from scipy.stats import theilslopes
+
+    rng = np.random.default_rng(4)
+    for n in (2, 9, 40):
+        x = np.sort(rng.uniform(0.0, 60.0, n))
+        y = 0.01 * x + rng.normal(0.0, 0.02, n)
+        y[: n // 4] += 2.0  # outliers
+        want = theilslopes(y, x)
+        assert theil_sen(x, y) == pytest.approx((want[0], want[1]), abs=1e-12)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -78,6 +79,8 @@ class RailFitParams:
         The ortho's GSD (the strips are sampled at least twice as coarse along the track).
     max_range_m
         Farthest a key frame is used.
+    workers
+        Threads rendering the strips (each station's strip is independent of the others).
     """
 
     gauge_m: float
@@ -87,6 +90,7 @@ class RailFitParams:
     rail_search_m: float
     gsd_m: float
     max_range_m: float
+    workers: int = 1
 
 
 @dataclass(frozen=True)
@@ -139,13 +143,13 @@ class TileParams:
 
 def views_near(views: list[View], centre: NDArray, radius: float) -> list[int]:
     """Views whose camera is within ``radius`` (horizontally) of ``centre`` and which look towards it."""
-    out = []
-    for i, v in enumerate(views):
-        c = v.center
-        rel = np.array([centre[0] - c[0], centre[1] - c[1]])
-        if np.hypot(*rel) <= radius and (v.R[2, 0] * rel[0] + v.R[2, 1] * rel[1]) > -radius * 0.25:
-            out.append(i)
-    return out
+    if not views:
+        return []
+    c = np.array([v.center[:2] for v in views])
+    fwd = np.array([v.R[2, :2] for v in views])
+    rel = np.asarray(centre, dtype=np.float64)[:2] - c
+    ok = (np.hypot(rel[:, 0], rel[:, 1]) <= radius) & ((fwd[:, 0] * rel[:, 0] + fwd[:, 1] * rel[:, 1]) > -radius * 0.25)
+    return np.flatnonzero(ok).tolist()
 
 
 def fit_rail_bands(
@@ -180,8 +184,10 @@ def fit_rail_bands(
     edges = np.full((2, len(stations)), np.nan)
     scores = np.zeros((2, len(stations)))
     report: dict[str, Any] = {"stations": stations.round(3).tolist(), "top_local_m": top.round(4).tolist()}
-    progress.start(float(len(stations)), "rail heads")
-    for k, st in enumerate(stations):
+
+    def measure(k: int) -> list[tuple[float, float]]:
+        """Station ``k``'s running edges and scores per side (NaN, 0 where unseen)."""
+        st = stations[k]
         # One strip across both rails at rail-top height: the heads show at their true offsets there.
         ss = np.arange(st - 0.5 * cfg.rail_window_m, st + 0.5 * cfg.rail_window_m, along)
         S, D = np.meshgrid(ss, dd, indexing="ij")
@@ -190,16 +196,25 @@ def fit_rail_bands(
         cand = views_near(views, np.array([float(np.mean(x)), float(np.mean(y))]), cfg.max_range_m + cfg.rail_window_m)
         res = render_tile(x.astype(np.float32), y.astype(np.float32), z, views, cand, image, feather,
                           cfg.max_range_m, 0.0, coarse=4)
-        progress.advance(1)
+        got = [(math.nan, 0.0), (math.nan, 0.0)]
         if not res.alpha.any():
-            continue
+            return got
         grey = cv2.cvtColor(np.clip(res.bgr, 0, 255).astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float64)
         for j, (cols, (_, sign)) in enumerate(zip((slice(0, split), slice(split, None)), sides, strict=True)):
             ok = res.alpha[:, cols].all(axis=1)  # along-track positions seen across the whole rail strip
             if ok.sum() < 5:
                 continue
             profile = np.median(grey[ok][:, cols], axis=0)
-            edges[j, k], scores[j, k] = locate_rail_edge(profile, samp, float(dd[cols][0]), head, +1 if sign > 0 else -1)
+            got[j] = locate_rail_edge(profile, samp, float(dd[cols][0]), head, +1 if sign > 0 else -1)
+        return got
+
+    progress.start(float(len(stations)), "rail heads")
+    # The strips render in threads (NumPy and OpenCV release the GIL); results come back in station order.
+    with ThreadPoolExecutor(max_workers=max(1, cfg.workers)) as pool:
+        for k, got in enumerate(pool.map(measure, range(len(stations)))):
+            for j, (edge, score) in enumerate(got):
+                edges[j, k], scores[j, k] = edge, score
+            progress.advance(1)
     bands: list[RailBand] = []
     for j, (side, sign) in enumerate(sides):
         e, sc = edges[j], scores[j]
@@ -319,17 +334,20 @@ def finest_gsd(
     """
     ss = np.linspace(s_range[0], s_range[1], int(min(100, max(2, (s_range[1] - s_range[0]) // 1.0))))
     dd = np.linspace(-half_width_m, half_width_m, 9)
-    best = []
-    for st in ss:
-        S, D = np.full(len(dd), st), dd
-        x, y = surface.axis.to_world(S, D)
-        z = surface.heights(S, D)
-        b = np.full(len(dd), np.inf, np.float32)
-        for i in views_near(views, np.array([float(np.mean(x)), float(np.mean(y))]), max_range_m + half_width_m):
-            fp, _, _ = footprints(views[i], x.astype(np.float32), y.astype(np.float32), z, max_range_m)
-            b = np.minimum(b, fp)
-        best.append(b)
-    allb = np.concatenate(best)
+    S, D = np.meshgrid(ss, dd, indexing="ij")
+    x, y = surface.axis.to_world(S, D)
+    z = surface.heights(S, D)
+    xf, yf = x.astype(np.float32), y.astype(np.float32)
+    # Which views serve which station (as per station before), then each view once over all its stations.
+    serves = np.zeros((len(views), len(ss)), bool)
+    for k in range(len(ss)):
+        serves[views_near(views, np.array([float(np.mean(x[k])), float(np.mean(y[k]))]), max_range_m + half_width_m), k] = True
+    best = np.full(S.shape, np.inf, np.float32)
+    for i in np.flatnonzero(serves.any(axis=1)):
+        rows = np.flatnonzero(serves[i])
+        fp, _, _ = footprints(views[i], xf[rows], yf[rows], z[rows], max_range_m)
+        best[rows] = np.minimum(best[rows], fp)
+    allb = best.ravel()
     seen = np.isfinite(allb)
     return float(0.5 * np.median(allb[seen])) if seen.any() else math.nan
 

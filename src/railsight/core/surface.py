@@ -37,6 +37,8 @@ __all__ = [
     "grid_ground",
     "locate_rail_edge",
     "rail_top_heights",
+    "savgol_interp",
+    "theil_sen",
     "track_axis",
 ]
 
@@ -106,6 +108,55 @@ class TrackAxis:
         return p[:, 0].reshape(shape), p[:, 1].reshape(shape)
 
 
+def savgol_interp(x: NDArray, window: int, order: int) -> FloatArray:
+    """Savitzky-Golay smoothing along axis 0 with the ends fitted (SciPy's ``savgol_filter(..., mode="interp")``).
+
+    Written here because importing ``scipy.signal`` costs more CPU than the ortho stage's
+    whole surface fit (about 1.2 s).  Inside, each value is the local least-squares polynomial
+    of degree ``order`` over ``window`` (odd) samples evaluated at its centre; the first and last
+    ``window // 2`` values come from one such polynomial fitted to the first / last ``window``
+    samples.
+
+    Parameters
+    ----------
+    x
+        ``(n, ...)`` samples, ``n >= window``.
+    window, order
+        Odd window length and polynomial degree (``order < window``).
+    """
+    from scipy.ndimage import convolve1d
+
+    a = np.asarray(x, dtype=np.float64)
+    half = window // 2
+    pos = np.arange(-half, window - half, dtype=np.float64)
+    coeffs = np.linalg.lstsq(pos[None, :] ** np.arange(order + 1, dtype=np.float64)[:, None],
+                             np.eye(order + 1)[0], rcond=None)[0]
+    out = convolve1d(a, coeffs[::-1], axis=0, mode="constant")
+    flat = a.reshape(len(a), -1)
+    t = np.arange(window, dtype=np.float64)
+    for lo, hi in ((0, half), (len(a) - half, len(a))):
+        start = 0 if lo == 0 else len(a) - window
+        poly = np.polyfit(t, flat[start:start + window], order)
+        vals = np.vander(t[lo - start:hi - start], order + 1) @ poly
+        out[lo:hi] = vals.reshape((hi - lo, *a.shape[1:]))
+    return out
+
+
+def theil_sen(x: NDArray, y: NDArray) -> tuple[float, float]:
+    """Theil-Sen line ``(slope, intercept)`` of ``y`` on ``x``: SciPy's ``theilslopes`` (``method="separate"``).
+
+    The median of the pairwise slopes; the intercept ``median(y) - slope * median(x)``.  Written
+    here to spare the ortho stage the import of ``scipy.stats`` (about 0.9 s of CPU).
+    """
+    xa = np.asarray(x, dtype=np.float64).ravel()
+    ya = np.asarray(y, dtype=np.float64).ravel()
+    dx = xa[:, None] - xa
+    dy = ya[:, None] - ya
+    pos = dx > 0
+    slope = float(np.median(dy[pos] / dx[pos]))
+    return slope, float(np.median(ya) - slope * np.median(xa))
+
+
 def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behind_m: float = 2.0, ahead_m: float = 6.0) -> TrackAxis:
     """A smooth axis through camera centres given in the order of travel.
 
@@ -139,13 +190,11 @@ def track_axis(centres: NDArray, smooth_m: float = 4.0, step: float = 0.05, behi
     xy = np.stack([np.interp(sc, arc, c[:, i]) for i in (0, 1)], axis=1)
     window = 2 * int(round(smooth_m / coarse)) + 1
     if smooth_m > 0 and len(sc) > 5:
-        from scipy.signal import savgol_filter
-
         # A local quadratic fit: smooths vibration and noise without cutting the corners of a curve
         # (a Gaussian would pull the axis inward by sigma^2 / 2R), and fits the ends instead of padding them.
         window = min(window, len(sc) - (1 - len(sc) % 2))
         if window > 3:
-            xy = savgol_filter(xy, window, 2, axis=0, mode="interp")
+            xy = savgol_interp(xy, window, 2)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     t0 = (xy[1] - xy[0]) / np.linalg.norm(xy[1] - xy[0])
     t1 = (xy[-1] - xy[-2]) / np.linalg.norm(xy[-1] - xy[-2])
@@ -348,13 +397,11 @@ def rail_top_heights(
         out[bad] = np.interp(np.asarray(stations)[bad], np.asarray(stations)[~bad], out[~bad])
     if smooth_m > 0 and len(out) >= 3:
         from scipy.ndimage import median_filter
-        from scipy.signal import savgol_filter
-        from scipy.stats import theilslopes
 
         st = np.asarray(stations, dtype=np.float64)
         # Stations far off the line's robust grade (points under the first camera that the images
         # barely see, a cluster on a mast) are dropped before smoothing, so they do not spread.
-        slope, icpt, _, _ = theilslopes(out, st)
+        slope, icpt = theil_sen(st, out)
         off = np.abs(out - (icpt + slope * st))
         keep = off <= max(OUTLIER_TOP_M, 3.0 * 1.4826 * float(np.median(off)))
         if keep.sum() >= 2 and not keep.all():
@@ -363,7 +410,7 @@ def rail_top_heights(
         k = max(3, int(round(smooth_m / max(step, 1e-6))) | 1)
         k = min(k, len(out) if len(out) % 2 else len(out) - 1)
         if k >= 3:
-            out = savgol_filter(median_filter(out, size=k, mode="nearest"), k, 1, mode="interp")
+            out = savgol_interp(median_filter(out, size=k, mode="nearest"), k, 1)
     return out
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -54,9 +55,9 @@ class View:
     width: int
     height: int
 
-    @property
+    @cached_property
     def center(self) -> FloatArray:
-        """Camera centre in the model frame."""
+        """Camera centre in the model frame (computed once: every tile asks every view for it)."""
         return -self.R.T @ self.t
 
     def project(self, x: NDArray, y: NDArray, z: NDArray) -> tuple[NDArray, NDArray, NDArray]:

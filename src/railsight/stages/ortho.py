@@ -271,11 +271,17 @@ def _surface_params(cfg: OrthoSettings) -> SurfaceParams:
     rails = RailFitParams(
         gauge_m=cfg.gauge_m, rail_head_width_m=cfg.rail_head_width_m, rail_window_m=cfg.rail_window_m,
         rail_height_m=cfg.rail_height_m, rail_search_m=cfg.rail_search_m, gsd_m=cfg.gsd_m, max_range_m=cfg.max_range_m,
+        workers=_workers(cfg),
     )
     return SurfaceParams(
         ahead_m=cfg.ahead_m, half_width_m=cfg.half_width_m, ground_cell_m=cfg.ground_cell_m,
         ground_max_above_m=cfg.ground_max_above_m, rails=rails if cfg.rails else None,
     )
+
+
+def _workers(cfg: OrthoSettings) -> int:
+    """Threads for the rail strips and the tiles: ``ortho.workers``, 0 meaning one per CPU core."""
+    return cfg.workers or (os.cpu_count() or 1)
 
 
 def _gsd_warnings(gsd_m: float, finest: float) -> list[str]:
@@ -326,7 +332,7 @@ def _write_tiles(
     def render_one(tile: tuple[int, int, int, int]) -> RenderedTile | None:
         return render_ortho_tile(surface, grid, model.origin, s_range, model.views, images.image, images.feather, params, tile)
 
-    workers = cfg.workers or (os.cpu_count() or 1)
+    workers = _workers(cfg)
     progress.start(float(len(tiles)), "tiles")
     with CogWriter(tmp / "ortho.tif", o_spec) as ortho_w, CogWriter(tmp / "dsm.tif", d_spec) as dsm_w, \
             ThreadPoolExecutor(max_workers=workers) as pool:

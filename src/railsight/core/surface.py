@@ -301,8 +301,7 @@ def grid_ground(
     # First pass: a low percentile per cell, then the local ground as the median of those over
     # 5 x 5 cells, so that a cell full of mast or rail points still gets the ground of its neighbours.
     low = np.full(ns * nd, np.nan)
-    for a, b in zip(starts, ends, strict=True):
-        low[flat[a]] = zz[a + int(0.25 * (b - a - 1))]
+    low[flat[starts]] = zz[starts + (0.25 * (ends - starts - 1)).astype(np.int64)]
     low2 = low.reshape(ns, nd)
     pad = np.pad(low2, 2, mode="constant", constant_values=np.nan)
     shifted = np.stack([pad[i : i + ns, j : j + nd] for i in range(5) for j in range(5)])
@@ -314,12 +313,15 @@ def grid_ground(
             local = np.nanmedian(shifted, axis=0).ravel()
     value = np.full(ns * nd, np.nan)
     support = np.zeros(ns * nd, np.int32)
-    for a, b in zip(starts, ends, strict=True):
-        seg = zz[a:b]
-        seg = seg[seg <= local[flat[a]] + max_above]
-        if len(seg):
-            value[flat[a]] = float(np.median(seg))
-            support[flat[a]] = len(seg)
+    # Each cell's heights are sorted, so the ground points (not above local + max_above) are a prefix
+    # of its run, and their median is the middle of that prefix (all cells at once: one per loop
+    # iteration cost more than the rest of the surface).
+    kept = np.add.reduceat((zz <= local[flat] + max_above).astype(np.int64), starts)
+    has = kept > 0
+    lo = starts[has] + (kept[has] - 1) // 2
+    hi = starts[has] + kept[has] // 2
+    value[flat[starts[has]]] = (zz[lo] + zz[hi]) / 2.0
+    support[flat[starts[has]]] = kept[has]
     value_grid = value.reshape(ns, nd)
     have = np.isfinite(value_grid)
     filled = np.where(have, value_grid, 0.0)

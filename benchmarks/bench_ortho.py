@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/bench_ortho.py [--lengths 20 50] [--gsd 0.01] [--runs 1] [--work DIR] [--real]
+                                     [--project DIR ...] [--baseline SRC]
 
 For each length a ``test-small``-like campaign (half-resolution video,
 20 km/h, straight) is simulated, ingested and key-framed once (cached in
@@ -14,12 +15,19 @@ metres of corridor per second (target >= 20 m/s) of wall time and of CPU time
 (on a shared machine the CPU figure is the steadier one), the stage's own timing
 split, and the peak memory of each length with the ratio long/short (the
 memory should not grow with the corridor: ratio near 1).
+
+``--project`` adds existing projects (e.g. a copy of the demo's; its ortho
+folder is overwritten).  ``--baseline SRC`` runs every measurement also with
+another checkout's ``src`` folder (e.g. ``git archive main src | tar -x -C
+/tmp/base``), alternating the two run by run so that both see the same load,
+and prints the ratios.  The machine's load average is printed as it goes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -77,6 +85,36 @@ def _prepare(work: Path, length: float, real: bool) -> Path:
     return proj_dir
 
 
+def _measure(proj: Path, gsd: float, src: str | None) -> dict:
+    """One ortho run of ``proj`` in a fresh subprocess (``src``: another checkout's ``src`` on the path)."""
+    env = dict(os.environ)
+    if src:
+        env["PYTHONPATH"] = src
+    out = subprocess.run([sys.executable, __file__, "--child", str(proj), "--gsd", str(gsd)],
+                         capture_output=True, text=True, check=True, env=env)
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def _print(label: str, runs: list[dict], gsd: float) -> None:
+    med = statistics.median(r["seconds"] for r in runs)
+    cpu = statistics.median(r["cpu_s"] for r in runs)
+    rss = statistics.median(r["rss_mb"] for r in runs)
+    corridor = runs[0]["length_m"]
+    print(f"{label}: corridor {corridor:.1f} m, {runs[0]['tiles']} tiles, grid {runs[0]['px'] / 1e6:.1f} Mpx, "
+          f"coverage {runs[0]['coverage']:.3f}")
+    print(f"      median {med:.2f} s over {len(runs)} run(s) -> {corridor / med:.2f} m/s at {gsd:g} m GSD "
+          f"(target >= 20 m/s: ratio {corridor / med / 20:.2f}); CPU {cpu:.2f} s = {corridor / cpu:.2f} m per CPU-second; "
+          f"peak RSS {rss:.0f} MB")
+    print(f"      timings (last run): {runs[-1]['timings']}")
+
+
+def _load() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
 def main() -> None:
     """Run the benchmark and print its figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -85,31 +123,35 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--work", type=Path, default=Path("/tmp/railsight_bench_ortho"))
     ap.add_argument("--real", action="store_true", help="reconstruct with the real stage instead of the truth")
+    ap.add_argument("--project", type=Path, nargs="*", default=[], help="also measure these existing projects")
+    ap.add_argument("--baseline", help="another checkout's src folder, measured alternately for comparison")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(args.child, args.gsd)
         return
     args.work.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for length in args.lengths:
-        proj = _prepare(args.work, length, args.real)
-        runs = []
+    print(f"load average before: {_load()}", flush=True)
+    results: dict[float, list[dict]] = {}
+    todo = [(f"{length:5.0f} m campaign", _prepare(args.work, length, args.real), length) for length in args.lengths]
+    todo += [(f"project {p}", p, None) for p in args.project]
+    for label, proj, length in todo:
+        runs, base = [], []
         for _ in range(args.runs):
-            out = subprocess.run([sys.executable, __file__, "--child", str(proj), "--gsd", str(args.gsd)],
-                                 capture_output=True, text=True, check=True)
-            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        results[length] = runs
-        med = statistics.median(r["seconds"] for r in runs)
-        cpu = statistics.median(r["cpu_s"] for r in runs)
-        rss = statistics.median(r["rss_mb"] for r in runs)
-        corridor = runs[0]["length_m"]
-        print(f"{length:5.0f} m campaign: corridor {corridor:.1f} m, {runs[0]['tiles']} tiles, grid {runs[0]['px'] / 1e6:.1f} Mpx, "
-              f"coverage {runs[0]['coverage']:.3f}")
-        print(f"      median {med:.2f} s over {len(runs)} run(s) -> {corridor / med:.2f} m/s at {args.gsd:g} m GSD "
-              f"(target >= 20 m/s: ratio {corridor / med / 20:.2f}); CPU {cpu:.2f} s = {corridor / cpu:.2f} m per CPU-second; "
-              f"peak RSS {rss:.0f} MB")
-        print(f"      timings (last run): {runs[-1]['timings']}")
+            if args.baseline:
+                base.append(_measure(proj, args.gsd, args.baseline))
+            runs.append(_measure(proj, args.gsd, None))
+        if length is not None:
+            results[length] = runs
+        if args.baseline:
+            _print(label + " [baseline]", base, args.gsd)
+        _print(label, runs, args.gsd)
+        if args.baseline:
+            bw, nw = (statistics.median(r["seconds"] for r in x) for x in (base, runs))
+            bc, nc = (statistics.median(r["cpu_s"] for r in x) for x in (base, runs))
+            br, nr = (statistics.median(r["rss_mb"] for r in x) for x in (base, runs))
+            print(f"      vs baseline: wall {bw / nw:.2f}x faster, CPU {bc / nc:.2f}x less, peak RSS {nr:.0f} / {br:.0f} MB")
+        print(f"      load average: {_load()}", flush=True)
     a, b = args.lengths
     ra = statistics.median(r["rss_mb"] for r in results[a])
     rb = statistics.median(r["rss_mb"] for r in results[b])

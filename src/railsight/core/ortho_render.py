@@ -209,9 +209,11 @@ def fit_rail_bands(
         return got
 
     progress.start(float(len(stations)), "rail heads")
-    # The strips render in threads (NumPy and OpenCV release the GIL); results come back in station order.
+    # The strips render in threads (NumPy and OpenCV release the GIL).  Last station first: the tiles,
+    # rendered next in the order of travel, then find the first key frames still decoded in the cache.
+    order = list(range(len(stations)))[::-1]
     with ThreadPoolExecutor(max_workers=max(1, cfg.workers)) as pool:
-        for k, got in enumerate(pool.map(measure, range(len(stations)))):
+        for k, got in zip(order, pool.map(measure, order), strict=True):
             for j, (edge, score) in enumerate(got):
                 edges[j, k], scores[j, k] = edge, score
             progress.advance(1)

@@ -256,9 +256,12 @@ def render_tile(
     if len(candidates):
         stack = coarse_footprints([views[i] for i in candidates], xs.ravel(), ys.ravel(), zs.ravel(), max_range,
                                   [feather(i) for i in candidates]).reshape(len(candidates), hc, wc)
-        order = np.argsort(stack, axis=0)
-        best = np.take_along_axis(stack, order[:1], axis=0)[0]
-        second = np.take_along_axis(stack, order[1:2], axis=0)[0] if len(candidates) > 1 else best
+        # Only the two smallest footprints per cell are needed: a partition, not a sort of all the views.
+        if len(candidates) > 1:
+            two = np.partition(stack, 1, axis=0)
+            best, second = two[0], two[1]
+        else:
+            best = second = stack[0]
         # Every view within the blend band of the best, with a margin; near a rail also the second
         # best (the rail may hide the best one in some cells).
         limit = best * np.float32(1.0 + blend_band)

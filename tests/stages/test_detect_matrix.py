@@ -42,7 +42,7 @@ MISSED = {
     "scene-3": "found 93.8 %; RMSE 1.15 GSD; gauge 21.4 mm at 0.65 cm (found 93.8 %, RMSE 1.15 GSD, gauge 21.4 mm): polished band narrower than the head, off its centre",
     "scene-4": "gauge 8.0 mm at 0.73 cm (found 99.2 %, RMSE 0.25 GSD, gauge 8.0 mm): polished band narrower than the head, off its centre",
     "scene-6": "gauge 7.9 mm at 2.51 cm (found 98.1 %, RMSE 0.21 GSD, gauge 7.9 mm)",
-    "scene-7": "nothing at 0.70 cm: lost at the sub-pixel profiles (the rust heads show no contrast on the grey: median 0 levels)",
+    "scene-7": "found 97.4 % at 0.70 cm (found 97.4 %, RMSE 0.47 GSD, gauge 2.6 mm)",
     "scene-8": "nothing at 1.81 cm: lost at the sub-pixel profiles (no head of the expected width and contrast)",
     "scene-9": "gauge 4.1 mm at 0.61 cm (found 99.7 %, RMSE 0.20 GSD, gauge 4.1 mm)",
     "scene-10": "found 95.0 % at 2.78 cm (found 95.0 %, RMSE 0.06 GSD, gauge 6.7 mm)",

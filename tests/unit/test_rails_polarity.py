@@ -128,3 +128,64 @@ def test_bootstrap_finds_the_heads_whatever_their_look(head: float, bg: float, f
     grey = rgb[..., 0].astype(float)
     on = grey[labels == 1]
     assert abs(float(np.median(on)) - head) < 0.25 * abs(head - bg), (np.median(on), head)
+
+
+def _shadowed_track(gsd: float = 0.02, size: int = 400) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+    """Two rust heads, each with its shadow (dark, 15 cm) on the same side, on lighter brown ballast.
+
+    Returns the image, the head mask and ``(θ, ρ of the first head, ρ of its shadow's outer rim)``.
+
+    In grey each head is a step between its shadow and the ballast, not a
+    line, while the rims of the two shadows on the ballast lie at gauge
+    distance like the heads.
+    """
+    st = DetectSettings()
+    theta = math.radians(120.0)
+    t = st.rail_head_width_m / gsd
+    c = 0.5 * size * (math.cos(theta) + math.sin(theta))
+    half = 0.5 * (st.gauge_mm / 1000.0 + st.rail_head_width_m) / gsd
+    rhos = [c - half, c + half]
+    shadow = [r - 0.5 * t - 0.075 / gsd for r in rhos]
+    colours = {"ballast": (150.0, 132.0, 112.0), "shadow": (42.0, 40.0, 44.0), "head": (125.0, 72.0, 44.0)}
+    planes = [
+        bands((size, size), theta, [(shadow, 0.15 / gsd, colours["shadow"][k]), (rhos, t, colours["head"][k])], colours["ballast"][k], s=4)
+        for k in range(3)
+    ]
+    rng = np.random.default_rng(7)
+    noise = cv2.GaussianBlur(rng.normal(0, 6, (size, size)).astype(np.float32), (0, 0), 0.8)
+    rgb = np.clip(np.stack(planes, axis=2) + noise[..., None] + 0.5, 0, 255).astype(np.uint8)
+    head = bands((size, size), theta, [(rhos, t, 1.0)], 0.0, s=4) > 0.5
+    return rgb, head, (theta, rhos[0], shadow[0] - 0.075 / gsd)
+
+
+def test_bootstrap_tells_heads_from_shadow_rims() -> None:
+    """Matrix scene 7's look: rust heads between their shadows and lighter ballast.
+
+    A segment along a head is a line on the colour channel, one along a
+    shadow's rim is no line in grey (of either polarity), and the bootstrap's
+    labels lie on the heads.  (On scene 7 itself the grey's paired "heads"
+    were all shadow rims; there the old rule kept them and found nothing.)
+    """
+    st = DetectSettings()
+    rgb, head, rails_rhos = _shadowed_track()
+    t_px = st.rail_head_width_m / 0.02
+    g = rc.grey(rgb)
+    # The rule itself: a segment along a head's centre is a line in colour, one along a shadow's rim is not one in grey.
+    lab_a = np.ascontiguousarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)[..., 1])
+    valid = np.ones(g.shape, bool)
+    theta, rho, rim = rails_rhos
+
+    def along(r: float) -> rc.Segment:
+        """200 px of the line ``x cos θ + y sin θ = r`` about the image's middle."""
+        n, d = np.array([math.cos(theta), math.sin(theta)]), np.array([-math.sin(theta), math.cos(theta)])
+        mid = r * n + float(np.array([200.0, 200.0]) @ d) * d
+        p0, p1 = mid - 100 * d, mid + 100 * d
+        return rc.Segment((float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), 0, r, theta)
+
+    assert rc._is_line(lab_a, valid, along(rho), t_px, 1)
+    assert not rc._is_line(g, valid, along(rim), t_px, 1) and not rc._is_line(g, valid, along(rim), t_px, -1)
+    labels, pairs, _ = rc.bootstrap_labels(rgb, valid, 0.02, track_params(st).bootstrap)
+    assert pairs >= 2
+    # The labels lie on the heads, not on the rims of the shadows beside them.
+    on = labels == 1
+    assert float(np.mean(head[on])) > 0.8, float(np.mean(head[on]))

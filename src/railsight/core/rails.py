@@ -262,8 +262,12 @@ def bootstrap_labels(
     want = {"auto": (1, -1), "bright": (1,), "dark": (-1,)}[settings.head_polarity]
     found = _bootstrap_lines(g, valid, inner, k, gsd_m, gauge_px, settings, want)
     score = {p: len(ix) for p, (_, ix) in found.items()}
-    # Fewer than 4 paired segments (two windows' worth of both rails): hardly any heads in grey.
-    if settings.head_polarity == "auto" and max(score.values(), default=0) < 4:
+    # Fewer than 4 paired segments that are lines (two windows' worth of both rails): hardly any heads in
+    # grey.  The top-hat also answers beside a step (the rim of a rail's shadow on the ballast), and two
+    # rails' shadows pair at gauge as well as their heads do (matrix scene 7: rust heads between their
+    # shadows and lighter ballast, whose grey pairs were all shadow rims).
+    lines = {p: sum(_is_line(g, valid, segs[i], t_px, p) for i in ix) for p, (segs, ix) in found.items()}
+    if settings.head_polarity == "auto" and max(lines.values(), default=0) < 4:
         # A head may differ from what lies beside it in colour more than in brightness (a rusty head
         # between its shadow and the ballast): Lab's two colour channels, both polarities, then.  Tried
         # only as a fallback: on the real viaduct view colour labels won (below) and brought 28 m of false
@@ -284,6 +288,40 @@ def bootstrap_labels(
                 return colour[0], colour[1], _grey_polarity(g, colour[0], t_px)
             return plain
     return _bootstrap_finish(found, valid, t_px)
+
+
+def _is_line(g: U8, valid: NDArray[np.bool_], sg: Segment, t_px: float, polarity: int) -> bool:
+    """Whether segment ``sg`` lies on a line of ``polarity`` in ``g``, not on an edge.
+
+    Along the segment the median grey of its centre line is compared with
+    that of the ground two and a half head widths to either side: a head
+    differs from both sides the same way, beyond the scatter along the
+    segment, where an edge (the rim of a rail's shadow on the ballast)
+    differs from one side only.  A side mostly without data tells nothing.
+    """
+    h, w = g.shape
+    n = max(2, int(sg.length))
+    tt = np.linspace(0.0, 1.0, n)
+    x = sg.p0[0] + tt * (sg.p1[0] - sg.p0[0])
+    y = sg.p0[1] + tt * (sg.p1[1] - sg.p0[1])
+    ln = max(sg.length, 1e-9)
+    nx, ny = -(sg.p1[1] - sg.p0[1]) / ln, (sg.p1[0] - sg.p0[0]) / ln
+    vals: list[NDArray[np.uint8]] = []
+    # Beside: two and a half head widths out, past a rail foot (150 mm wide, as rusty as a rusty head).
+    for off in (0.0, -2.5 * t_px, 2.5 * t_px):
+        xi = np.clip(np.round(x + off * nx).astype(int), 0, w - 1)
+        yi = np.clip(np.round(y + off * ny).astype(int), 0, h - 1)
+        ok = valid[yi, xi]
+        vals.append(g[yi, xi][ok] if ok.mean() >= 0.5 else g[:0, 0])
+    head, sides = vals[0].astype(np.float64), [v.astype(np.float64) for v in vals[1:] if v.size >= 2]
+    if head.size < 2 or not sides:
+        return True
+    # Differing from a side: the medians apart by more than twice their standard error.
+    return all(
+        polarity * (float(np.median(head)) - float(np.median(v)))
+        > 2.0 * 1.2533 * math.sqrt(float(head.var()) / head.size + float(v.var()) / v.size)
+        for v in sides
+    )
 
 
 def _separation_score(rgb: U8, labels: NDArray[np.int8], gsd_m: float, settings: BootstrapParams) -> float:

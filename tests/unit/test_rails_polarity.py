@@ -189,3 +189,35 @@ def test_bootstrap_tells_heads_from_shadow_rims() -> None:
     # The labels lie on the heads, not on the rims of the shadows beside them.
     on = labels == 1
     assert float(np.mean(head[on])) > 0.8, float(np.mean(head[on]))
+
+
+def test_a_head_between_dark_lines_on_brighter_ground_is_measured_on_the_top_hat() -> None:
+    """Matrix scene 8's look: a dull head flanked by the dark lines of its web, brighter ground beyond.
+
+    On the grey the profiles' background (a few pixels out) is the ground,
+    brighter than the head, so no station measures; on the grey's top-hat at
+    the head's scale (what detect falls back to) the head stands on the dark
+    lines and its centre is measured where it is.
+    """
+    from railsight.stages.detect import _hat_greys
+
+    st = DetectSettings(smooth_m=0.0, extend_m=0.0, head_polarity="bright")
+    theta = math.radians(-25.0 + 90.0)
+    rho = 150.3
+    layers = [([rho], T_PX + 4.0, 45.0), ([rho], T_PX, 70.0)]
+    img = cv2.GaussianBlur(bands((300, 300), theta, layers, 140.0, s=16), (0, 0), 0.6)
+    d = np.array([-math.sin(theta), math.cos(theta)])
+    p0 = rho * np.array([math.cos(theta), math.sin(theta)])
+    guess = np.array([p0 - 140 * d, p0 + 140 * d]) + 1.0 * np.array([math.cos(theta), math.sin(theta)])
+    valid = np.ones(img.shape, bool)
+    profile = track_params(st).profile
+    plain = tc.refine_rail(img.astype(np.float32), valid, guess, GSD, profile)
+    assert plain is None or len(plain) < 10
+    rgb = np.repeat(np.clip(img + 0.5, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    (hat, hat_profile), = _hat_greys(rgb, GSD, profile)
+    piece = tc.refine_rail(hat, valid, guess, GSD, hat_profile)
+    assert piece is not None and len(piece) >= 10
+    centre = rc.normal_distance(rho, theta, piece.centre[:, 0], piece.centre[:, 1])
+    assert np.abs(centre).max() <= 0.1, np.abs(centre).max()
+    # Its width is not the head's: the opening follows the dark lines' blurred flanks into the head's
+    # shoulders (6.3 px for 7.2 here), so a gauge from these edges comes out wide.

@@ -390,6 +390,16 @@ def _bright(profile: ProfileParams) -> ProfileParams:
     return profile if profile.head_polarity == "bright" else replace(profile, head_polarity="bright")
 
 
+def _hat_greys(rgb: NDArray[np.uint8], gsd: float, profile: ProfileParams) -> list[tuple[NDArray[np.float32], ProfileParams]]:
+    """The grey's white and black top-hats at the head's scale (as many as ``profile.head_polarity`` allows), each
+    with the parameters measuring a bright head on it."""
+    t_px = profile.rail_head_width_m / gsd
+    g = np.asarray(cv2.GaussianBlur(rc.grey(rgb), (0, 0), 0.6), dtype=np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(round(1.1 * t_px)) + 1,) * 2)
+    ops = {"auto": (cv2.MORPH_TOPHAT, cv2.MORPH_BLACKHAT), "bright": (cv2.MORPH_TOPHAT,), "dark": (cv2.MORPH_BLACKHAT,)}
+    return [(np.asarray(cv2.morphologyEx(g, op, k), dtype=np.float32), _bright(profile)) for op in ops[profile.head_polarity]]
+
+
 def _block_pieces(
     blk: _Block, model: TrackModel, gsd_full: float, factor: int, st: DetectSettings, params: TrackParams,
     stats: _BlockStats | None = None,
@@ -434,9 +444,19 @@ def _block_pieces(
         greys = [(np.asarray(cv2.GaussianBlur(rc.grey(blk.rgb).astype(np.float32), (0, 0), 0.6), dtype=np.float32), params.profile)]
         if model.head_axis is not None:
             greys.append((np.asarray(cv2.GaussianBlur(rc.project_grey(blk.rgb, model.head_axis), (0, 0), 0.6), dtype=np.float32), _bright(params.profile)))
+        hats: list[tuple[NDArray[np.float32], ProfileParams]] | None = None
         for line in tc.chain_segments(segs, gsd_full, params.chain):
             stats.lines += 1
             measured = [p for g, s in greys if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
+            stations = float(np.sum(np.hypot(*np.diff(line, axis=0).T))) * gsd_full / st.station_step_m
+            if max((len(p.centre) for p in measured), default=0) < 0.5 * stations:
+                # Neither shows a head of the expected width above what lies beside it at half the
+                # stations or more: a head between the dark lines of its web or shadow with brighter
+                # ground beyond (matrix scene 8), where the profiles' background falls on the ground.
+                # The top-hat at the head's scale keeps the head and flattens what is wider, so the head
+                # stands on what flanks it.
+                hats = _hat_greys(blk.rgb, gsd_full, params.profile) if hats is None else hats
+                measured += [p for g, s in hats if (p := tc.refine_rail(g, blk.valid, line, gsd_full, s)) is not None]
             if measured:
                 # The plain grey's measure unless the colour axis measures the rail markedly longer.
                 pieces.append(max(measured, key=lambda p: len(p.centre) * (1.0 if p is measured[0] else 0.8)))

@@ -262,8 +262,12 @@ def bootstrap_labels(
     want = {"auto": (1, -1), "bright": (1,), "dark": (-1,)}[settings.head_polarity]
     found = _bootstrap_lines(g, valid, inner, k, gsd_m, gauge_px, settings, want)
     score = {p: len(ix) for p, (_, ix) in found.items()}
-    # Fewer than 4 paired segments (two windows' worth of both rails): hardly any heads in grey.
-    if settings.head_polarity == "auto" and max(score.values(), default=0) < 4:
+    # Fewer than 4 paired segments that are lines (two windows' worth of both rails): hardly any heads in
+    # grey.  The top-hat also answers beside a step (the rim of a rail's shadow on the ballast), and two
+    # rails' shadows pair at gauge as well as their heads do (matrix scene 7: rust heads between their
+    # shadows and lighter ballast, whose grey pairs were all shadow rims).
+    lines = {p: sum(_is_line(g, valid, segs[i], t_px, p) for i in ix) for p, (segs, ix) in found.items()}
+    if settings.head_polarity == "auto" and max(lines.values(), default=0) < 4:
         # A head may differ from what lies beside it in colour more than in brightness (a rusty head
         # between its shadow and the ballast): Lab's two colour channels, both polarities, then.  Tried
         # only as a fallback: on the real viaduct view colour labels won (below) and brought 28 m of false
@@ -284,6 +288,40 @@ def bootstrap_labels(
                 return colour[0], colour[1], _grey_polarity(g, colour[0], t_px)
             return plain
     return _bootstrap_finish(found, valid, t_px)
+
+
+def _is_line(g: U8, valid: NDArray[np.bool_], sg: Segment, t_px: float, polarity: int) -> bool:
+    """Whether segment ``sg`` lies on a line of ``polarity`` in ``g``, not on an edge.
+
+    Along the segment the median grey of its centre line is compared with
+    that of the ground two and a half head widths to either side: a head
+    differs from both sides the same way, beyond the scatter along the
+    segment, where an edge (the rim of a rail's shadow on the ballast)
+    differs from one side only.  A side mostly without data tells nothing.
+    """
+    h, w = g.shape
+    n = max(2, int(sg.length))
+    tt = np.linspace(0.0, 1.0, n)
+    x = sg.p0[0] + tt * (sg.p1[0] - sg.p0[0])
+    y = sg.p0[1] + tt * (sg.p1[1] - sg.p0[1])
+    ln = max(sg.length, 1e-9)
+    nx, ny = -(sg.p1[1] - sg.p0[1]) / ln, (sg.p1[0] - sg.p0[0]) / ln
+    vals: list[NDArray[np.uint8]] = []
+    # Beside: two and a half head widths out, past a rail foot (150 mm wide, as rusty as a rusty head).
+    for off in (0.0, -2.5 * t_px, 2.5 * t_px):
+        xi = np.clip(np.round(x + off * nx).astype(int), 0, w - 1)
+        yi = np.clip(np.round(y + off * ny).astype(int), 0, h - 1)
+        ok = valid[yi, xi]
+        vals.append(g[yi, xi][ok] if ok.mean() >= 0.5 else g[:0, 0])
+    head, sides = vals[0].astype(np.float64), [v.astype(np.float64) for v in vals[1:] if v.size >= 2]
+    if head.size < 2 or not sides:
+        return True
+    # Differing from a side: the medians apart by more than twice their standard error.
+    return all(
+        polarity * (float(np.median(head)) - float(np.median(v)))
+        > 2.0 * 1.2533 * math.sqrt(float(head.var()) / head.size + float(v.var()) / v.size)
+        for v in sides
+    )
 
 
 def _separation_score(rgb: U8, labels: NDArray[np.int8], gsd_m: float, settings: BootstrapParams) -> float:
@@ -570,13 +608,15 @@ def track_grey(
 
 # --------------------------------------------------------------------------- edges and lines
 def fill_small_gaps(rgb: U8, valid: NDArray[np.bool_], max_gap_px: int) -> tuple[U8, NDArray[np.bool_]]:
-    """Fill no-data gaps narrower than ``max_gap_px`` with the median colour of the valid pixels.
+    """Fill no-data gaps narrower than ``max_gap_px`` with the mean colour of the data around each.
 
     A true orthophoto has a thin hole beside each rail head, where the rail
     hides the ground from every camera; without filling, the head's edge
-    there borders no-data and is discarded as a data edge.  A flat fill keeps
-    the head's edge a sharp step where it is (an inpainting would smear the
-    head into the gap and move the edge outward).
+    there borders no-data and is discarded as a data edge.  A fill by the
+    local mean (of the head and the ground beside the gap) keeps the head's
+    edge a step where it is (an inpainting would smear the head into the gap
+    and move the edge outward) and follows the light: one colour for the
+    whole block is a bright strip in a shadow and a dark one on snow.
 
     Parameters
     ----------
@@ -600,7 +640,15 @@ def fill_small_gaps(rgb: U8, valid: NDArray[np.bool_], max_gap_px: int) -> tuple
     if not gaps.any():
         return rgb, valid
     out = rgb.copy()
-    out[gaps] = np.median(rgb[valid], axis=0).astype(np.uint8)
+    # The local mean of the data around each gap (within one gap width of it), not one colour for the
+    # whole block: in a train's shadow (matrix scene 22) or beside snow (scene 13) the block's median is
+    # far brighter than the ground beside the hole, and the filled strips became bright lines either
+    # side of the head, which then showed as a dark line between them.
+    r = (2 * max_gap_px + 1,) * 2
+    w = cv2.boxFilter(valid.astype(np.float32), -1, r, normalize=False)
+    local = cv2.boxFilter(rgb.astype(np.float32) * valid[..., None], -1, r, normalize=False) / np.maximum(w, 1.0)[..., None]
+    fill = np.where((w > 0)[..., None], local, np.median(rgb[valid], axis=0)[None, None, :])
+    out[gaps] = np.clip(fill[gaps] + 0.5, 0, 255).astype(np.uint8)
     return out, valid | gaps
 
 

@@ -254,6 +254,23 @@ class ReconstructSettings(_Section):
     max_gnss_offset_m: float = Field(1000.0, gt=0, description="a survey farther than this from the GNSS track is in the wrong CRS (error, m)")
     num_threads: int = Field(-1, description="CPU threads for pycolmap (-1: all)")
     seed: int = Field(0, description="random seed of RANSAC and the mapper, so runs repeat")
+    method: Literal["incremental", "posed"] = Field(
+        "incremental",
+        description="incremental: SIFT, matching and COLMAP's incremental mapper; posed: KLT tracks between key frames, poses from GNSS, "
+        "heading and one estimated camera mounting, triangulated and bundle-adjusted with pose priors (fast)",
+    )
+    klt_max_image_size: int = Field(960, ge=320, description="posed: KLT runs on key frames downscaled to this longest side (px)")
+    klt_max_corners: int = Field(1500, ge=100, description="posed: most live KLT tracks per key frame")
+    klt_window_px: int = Field(15, ge=5, le=101, description="posed: side of the KLT search window (px, at the KLT resolution)")
+    klt_fb_max_px: float = Field(0.5, gt=0, description="posed: a KLT point whose forward-backward flow disagrees by more than this is cut (px)")
+    posed_max_reproj_px: float = Field(2.0, gt=0, description="posed: observations reprojecting worse than this with the known poses are dropped (px)")
+    posed_min_angle_deg: float = Field(1.0, gt=0, description="posed: tracks whose rays meet at a smaller angle are not triangulated (degrees)")
+    mount_min_baseline_m: float = Field(1.5, gt=0, description="posed: shortest GNSS baseline of the key-frame pairs that estimate the camera mounting (m)")
+    mount_max_baseline_m: float = Field(4.0, gt=0, description="posed: longest GNSS baseline of those pairs (m)")
+    posed_ba_iterations: int = Field(50, ge=1, description="posed: most iterations of the bundle adjustment with GNSS pose priors")
+    posed_min_track_length: int = Field(
+        3, ge=2, description="posed: fewest key frames a KLT track must be seen in to become a tie point (shorter ones are many and weak)"
+    )
 
 
 class ChunksSettings(_Section):

@@ -94,7 +94,7 @@ from railsight.core.georef import (
 )
 from railsight.core.metrics import rms_3d
 from railsight.core.timesync import GCP_PENDING
-from railsight.errors import InputError, ProcessingError, ProjectError
+from railsight.errors import InputError, ParameterError, ProcessingError, ProjectError
 from railsight.io.atomic import atomic_dir
 from railsight.io.colmap_model import COLMAP_PIXEL_OFFSET, write_ply
 from railsight.io.products.frames import read_frames
@@ -909,6 +909,7 @@ class _Mapped:
     init: tuple[int, int, dict[str, Any]] | None
     matching_s: float
     mapping_s: float
+    posed: dict[str, Any] | None = None  # the posed path's account (mounting, tracks), summary.json's ``posed``
 
 
 @dataclass
@@ -942,8 +943,12 @@ def _require_control_for_unknowns(timing: _Timing | None, checked: ReconstructIn
         raise _clock_unknown("the project has no GCPs (inputs.gcps)")
 
 
-def _features_matches_and_map(work: Path, kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress: Progress) -> _Mapped:
-    """Steps 1-3: features, matches, the initial pair and incremental mapping."""
+def _features_matches_and_map(
+    work: Path, kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress: Progress, timing: _Timing | None = None
+) -> _Mapped:
+    """Steps 1-3: features, matches, the initial pair and incremental mapping (or the posed path's tracks and poses)."""
+    if cfg.method == "posed":
+        return _posed_map(kf_dir, kfs, cfg, progress, timing)
     db_path = work / "database.db"
     progress.start(None, "features and matching")
     t0 = time.time()
@@ -962,11 +967,238 @@ def _features_matches_and_map(work: Path, kf_dir: Path, kfs: _KeyFrames, cfg: Re
     return _Mapped(models, init, t_match, t_map)
 
 
-def _align_models_to_gnss(models: list[Any], kfs: _KeyFrames, cfg: ReconstructSettings, warnings: list[str]) -> list[dict[str, Any]]:
-    """Step 4: each model onto its GNSS positions, levelled about the track; georef.json's ``gnss_alignment``."""
+def _keyframe_forward(kfs: _KeyFrames, timing: _Timing | None, chord_m: float = 12.0) -> NDArray[np.float64]:
+    """``(N, 3)`` body forward axes: ingest's heading (the bogie chord) when known, else the GNSS path's chord, pitched by its grade."""
+    xyz = kfs.local
+    ok = np.all(np.isfinite(xyz), axis=1)
+    idx = np.flatnonzero(ok)
+    s = np.zeros(len(xyz))
+    s[idx] = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz[idx, :2], axis=0), axis=1))])
+    fwd = np.full((len(xyz), 3), np.nan)
+    for i in idx:
+        # The chord of the path centred on the key frame (shortened at the ends).
+        a = idx[np.argmin(np.abs(s[idx] - (s[i] - chord_m / 2)))]
+        b = idx[np.argmin(np.abs(s[idx] - (s[i] + chord_m / 2)))]
+        if a == b:
+            continue
+        d = xyz[b] - xyz[a]
+        horiz = float(np.linalg.norm(d[:2]))
+        grade = d[2] / horiz if horiz > 0 else 0.0
+        heading_known = timing is not None and bool(np.all(np.isfinite(timing.forward[i]))) and np.linalg.norm(timing.forward[i]) > 0
+        h = timing.forward[i] if timing is not None and heading_known else d / max(horiz, 1e-9)
+        fwd[i] = [h[0], h[1], grade]
+    return fwd
+
+
+def _posed_params(cfg: ReconstructSettings) -> tuple[Any, Any, Any]:
+    from railsight.core.klt_tracks import KltParams
+    from railsight.core.posed_mapping import MountParams, TriangulationParams
+
+    if cfg.mount_min_baseline_m >= cfg.mount_max_baseline_m:
+        raise ParameterError(
+            f"reconstruct.mount_min_baseline_m ({cfg.mount_min_baseline_m:g}) must be below reconstruct.mount_max_baseline_m ({cfg.mount_max_baseline_m:g})",
+            hint="fix them in railsight.yaml",
+        )
+    klt = KltParams(max_corners=cfg.klt_max_corners, window_px=cfg.klt_window_px, fb_max_px=cfg.klt_fb_max_px)
+    mount = MountParams(min_baseline_m=cfg.mount_min_baseline_m, max_baseline_m=cfg.mount_max_baseline_m, seed=max(cfg.seed, 0))
+    tri = TriangulationParams(max_reproj_px=cfg.posed_max_reproj_px, min_angle_deg=cfg.posed_min_angle_deg, min_views=cfg.posed_min_track_length)
+    return klt, mount, tri
+
+
+def _posed_images(kf_dir: Path, kfs: _KeyFrames, scale: float, colours: list[NDArray[np.uint8]]) -> Any:
+    """The key frames as (grey, mask) at the KLT resolution, one at a time; each full-size colour image kept for the points' colours."""
+    import cv2
+
+    for name in kfs.names:
+        bgr = cv2.imread(str(kf_dir / name), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"{kf_dir / name}: not a readable image", hint="rerun 'railsight keyframes --force'")
+        colours.append(np.asarray(bgr, dtype=np.uint8))
+        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        m = cv2.imread(str(kf_dir / "masks" / (Path(name).name + ".png")), cv2.IMREAD_GRAYSCALE)
+        mask = m if m is not None and m.shape == gray.shape else None
+        if scale != 1.0:
+            size = (int(round(gray.shape[1] * scale)), int(round(gray.shape[0] * scale)))
+            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST) if mask is not None else None
+        yield np.asarray(gray, dtype=np.uint8), (None if mask is None else np.asarray(mask, dtype=np.uint8))
+
+
+def _posed_map(kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress: Progress, timing: _Timing | None) -> _Mapped:
+    """Steps 1-3 of ``reconstruct.method: posed``: KLT tracks, poses from GNSS + heading + the estimated mounting, triangulation, BA.
+
+    See :mod:`railsight.core.klt_tracks` and :mod:`railsight.core.posed_mapping`.
+    """
+    from railsight.core.klt_tracks import track_sequence
+    from railsight.core.posed_mapping import base_rotations, estimate_mounting, triangulate_tracks
+
+    if not kfs.undistorted:
+        raise ProcessingError(
+            "reconstruct.method posed needs undistorted key frames (a pinhole camera); these are raw frames",
+            hint="calibrate the camera and rerun 'railsight keyframes --force', or set reconstruct.method: incremental",
+        )
+    klt_p, mount_p, tri_p = _posed_params(cfg)
+    cam = kfs.camera
+    k = np.array([[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]], [0.0, 0.0, 1.0]])
+    width, height = int(cam["width"]), int(cam["height"])
+    scale = min(1.0, cfg.klt_max_image_size / max(width, height))
+    progress.start(None, "KLT tracks")
+    t0 = time.time()
+    colours: list[NDArray[np.uint8]] = []
+    tracks = track_sequence(_posed_images(kf_dir, kfs, scale, colours), klt_p)
+    # Back to full-resolution OpenCV pixels.
+    tracks.uv = (tracks.uv + 0.5) / scale - 0.5
+    uv_cv = tracks.uv
+    t_tracks = time.time() - t0
+    progress.start(None, "poses and triangulation")
+    t0 = time.time()
+    fwd = _keyframe_forward(kfs, timing)
+    known = np.all(np.isfinite(kfs.local), axis=1) & np.all(np.isfinite(fwd), axis=1)
+    base = np.full((len(kfs.names), 3, 3), np.nan)
+    base[known] = base_rotations(fwd[known])
+    # The mounting from pairs a few metres apart, where both are known.
+    pairs = []
+    idx = np.flatnonzero(known)
+    target = (cfg.mount_min_baseline_m + cfg.mount_max_baseline_m) / 2
+    for a in idx:
+        d = np.linalg.norm(kfs.local[idx] - kfs.local[a], axis=1)
+        after = idx > a
+        if not after.any():
+            break
+        b = idx[after][np.argmin(np.abs(d[after] - target))]
+        uv_a, uv_b, _ = tracks.common(int(a), int(b))
+        pairs.append((uv_a, uv_b, base[a], kfs.local[b] - kfs.local[a]))
+    mount = estimate_mounting(pairs, k, mount_p)
+    if mount is None:
+        raise ProcessingError(
+            f"the camera mounting could not be estimated: no pair of key frames {cfg.mount_min_baseline_m:g}-{cfg.mount_max_baseline_m:g} m apart "
+            "shares enough KLT tracks on a ground plane",
+            hint="check the key-frame masks and reconstruct.mount_*_baseline_m, or set reconstruct.method: incremental",
+        )
+    rot = np.full_like(base, np.nan)
+    rot[known] = mount.rotation[None] @ base[known]
+    cam_idx = tracks.image
+    use = known[cam_idx]
+    # COLMAP's pixel convention (centres at +0.5) for the model and its camera.
+    uv = uv_cv + COLMAP_PIXEL_OFFSET
+    tri = triangulate_tracks(cam_idx[use], tracks.track[use], uv[use], k, np.nan_to_num(rot), np.nan_to_num(kfs.local), tri_p)
+    obs_keep = np.zeros(len(cam_idx), bool)
+    obs_keep[np.flatnonzero(use)[tri.obs]] = True
+    rec = _posed_model(kfs, k, width, height, rot, known, cam_idx, tracks.track, uv, obs_keep, tri, colours, uv_cv)
+    colours.clear()
+    ba = _posed_bundle_adjustment(rec, kfs, cfg)
+    t_map = time.time() - t0
+    pitch, yaw, roll = mount.angles_deg()
+    account = {
+        "tracks": int(tracks.n_tracks), "observations": int(len(tracks.track)), "points": int(rec.num_points3D()),
+        "klt_scale": round(scale, 4), "tracks_s": round(t_tracks, 3),
+        "mounting": {"pitch_deg": round(pitch, 4), "yaw_deg": round(yaw, 4), "roll_deg": round(roll, 4), "pairs": mount.pairs,
+                     "spread_deg": round(mount.spread_deg, 4), "rotation": np.round(mount.rotation, 8).tolist()},
+        "bundle_adjustment": ba,
+    }
+    if rec.num_reg_images() < 2:
+        raise ProcessingError(
+            f"no model could be built from the {len(kfs.names)} key frames (too few KLT tracks between them)",
+            hint="check the key-frame overlap (keyframes.overlap) and the masks, or set reconstruct.method: incremental",
+        )
+    return _Mapped([rec], None, t_tracks, t_map, account)
+
+
+def _posed_model(
+    kfs: _KeyFrames, k: NDArray[np.float64], width: int, height: int, rot: NDArray[np.float64], known: NDArray[np.bool_],
+    cam_idx: NDArray[np.int64], track: NDArray[np.int64], uv: NDArray[np.float64], obs_keep: NDArray[np.bool_], tri: Any,
+    colours: list[NDArray[np.uint8]], uv_cv: NDArray[np.float64],
+) -> Any:
+    """A pycolmap Reconstruction of the known poses and the triangulated tracks (one shared PINHOLE camera, one rig)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[k[0, 0], k[1, 1], k[0, 2], k[1, 2]], camera_id=1)
+    rec.add_camera(camera)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(camera.sensor_id)
+    rec.add_rig(rig)
+    point_of_track = {int(t): j for j, t in enumerate(tri.track)}
+    # Per image: its kept observations, in order, as its points2D.
+    elements: dict[int, list[tuple[int, int]]] = {}
+    for i in np.flatnonzero(known):
+        image_id = int(i) + 1
+        sel = np.flatnonzero((cam_idx == i) & obs_keep)
+        frame = pycolmap.Frame(frame_id=image_id, rig_id=1)
+        frame.add_data_id(pycolmap.data_t(camera.sensor_id, image_id))
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot[i]), -rot[i] @ kfs.local[i])
+        rec.add_frame(frame)
+        pts = pycolmap.Point2DList([pycolmap.Point2D(uv[m]) for m in sel])
+        rec.add_image(pycolmap.Image(name=kfs.names[i], points2D=pts, camera_id=1, image_id=image_id, frame_id=image_id))
+        for p2d, m in enumerate(sel):
+            elements.setdefault(point_of_track[int(track[m])], []).append((image_id, p2d))
+    for j, xyz in enumerate(tri.xyz):
+        els = elements.get(j, [])
+        if len(els) < 2:
+            continue
+        tr = pycolmap.Track()
+        for image_id, p2d in els:
+            tr.add_element(image_id, p2d)
+        # The colour where the point was first seen.
+        image_id, p2d = els[0]
+        x, y = np.clip(np.round(uv_cv[np.flatnonzero((cam_idx == image_id - 1) & obs_keep)[p2d]]).astype(int), 0, [width - 1, height - 1])
+        bgr = colours[image_id - 1][y, x]
+        rec.add_point3D(xyz, tr, np.asarray(bgr[::-1], dtype=np.uint8))
+    return rec
+
+
+def _posed_bundle_adjustment(rec: Any, kfs: _KeyFrames, cfg: ReconstructSettings) -> dict[str, Any]:
+    """Bundle adjustment of the posed model with the GNSS centres as position priors (pycolmap); intrinsics fixed unless refined."""
+    import pycolmap
+
+    t0 = time.time()
+    rec.update_point_3d_errors()
+    before = rec.compute_mean_reprojection_error()
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = cfg.refine_intrinsics
+    opts.refine_principal_point = False
+    opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = cfg.num_threads
+    opts.ceres.solver_options.max_num_iterations = cfg.posed_ba_iterations
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    if not cfg.refine_intrinsics:
+        for cam_id in rec.cameras:
+            config.set_constant_cam_intrinsics(cam_id)
+    cov = np.diag([cfg.prior_sigma_m**2] * 3)
+    priors = []
+    for image_id in rec.reg_image_ids():
+        img = rec.images[image_id]
+        p = kfs.local[image_id - 1]
+        priors.append(pycolmap.PosePrior(corr_data_id=img.data_id, position=p, position_covariance=cov,
+                                         coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
+    prior_opts = pycolmap.PosePriorBundleAdjustmentOptions()
+    pycolmap.create_pose_prior_bundle_adjuster(opts, prior_opts, config, priors, rec).solve()
+    rec.update_point_3d_errors()
+    after = rec.compute_mean_reprojection_error()
+    res = _gnss_residuals([rec], kfs)
+    return {"reprojection_px_before": summary_number(before), "reprojection_px": summary_number(after),
+            "gnss_rms_m": summary_number(rms_3d(res) if len(res) else math.nan), "seconds": round(time.time() - t0, 3)}
+
+
+def _align_models_to_gnss(
+    models: list[Any], kfs: _KeyFrames, cfg: ReconstructSettings, warnings: list[str], posed: bool = False
+) -> list[dict[str, Any]]:
+    """Step 4: each model onto its GNSS positions, levelled about the track; georef.json's ``gnss_alignment``.
+
+    A posed model is built in the GNSS frame: it is not moved (levelling it
+    would assume a camera without roll), only its fit is measured.
+    """
     gnss_fits = []
     for rec in models:
-        t, rms = _align_to_gnss(rec, kfs, cfg)
+        t: Similarity | None
+        if posed:
+            res = _gnss_residuals([rec], kfs)
+            t, rms = Similarity(), rms_3d(res) if len(res) else math.nan
+        else:
+            t, rms = _align_to_gnss(rec, kfs, cfg)
         gnss_fits.append({"transform": t.to_dict() if t else None, "rmse_m": summary_number(rms), "registered": rec.num_reg_images()})
         if not (rms <= max(10 * cfg.prior_sigma_m, 0.5)):
             warnings.append(
@@ -1242,6 +1474,8 @@ def _summary(
         "seconds_per_keyframe": round(seconds / len(kfs.names), 4),
         "initial_pair": mapped.init[2] if mapped.init else None,
         "timings": {"features_matching_s": round(mapped.matching_s, 3), "mapping_s": round(mapped.mapping_s, 3), **control.timings},
+        "method": "posed" if mapped.posed is not None else "incremental",
+        **({"posed": mapped.posed} if mapped.posed is not None else {}),
     })
 
 
@@ -1271,9 +1505,9 @@ def run(project: Project, settings: Settings, progress: Progress) -> StageResult
     with atomic_dir(out_dir) as tmp:
         work = tmp / "work"
         work.mkdir()
-        mapped = _features_matches_and_map(work, kf_dir, kfs, cfg, progress)
+        mapped = _features_matches_and_map(work, kf_dir, kfs, cfg, progress, timing)
         models = mapped.models
-        gnss_fits = _align_models_to_gnss(models, kfs, cfg, warnings)
+        gnss_fits = _align_models_to_gnss(models, kfs, cfg, warnings, posed=mapped.posed is not None)
         registered, unregistered = _registration(models, kfs, warnings)
         control = _ground_control(models, kfs, kf_dir, checked, timing, settings, params, progress, warnings)
         _write_models(tmp, models, kfs, settings.project.crs)

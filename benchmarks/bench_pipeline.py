@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_pipeline.py [PROJECT] [--campaign DIR] [--work DIR]
+    python benchmarks/bench_pipeline.py [PROJECT] [--campaign DIR] [--work DIR] [--method incremental|posed]
 
 With ``PROJECT`` (a project that has run, e.g. ``demo/project`` after ``make
 demo``) the figures are read from its ``manifest.json``.  Without it, the
@@ -13,8 +13,10 @@ and that run's manifest is read.
 Printed: each stage's seconds and share of the pipeline, the video's
 duration (from ingest's frame times, else the key frames'), the ratio
 pipeline time / video duration (< 1: faster than real time) and the
-simulation's time for comparison.  Times are one run's on a shared machine:
-noisy; rerun for a median.
+simulation's time for comparison, and the machine's load (1-minute load
+average before and after; this machine has ``os.cpu_count()`` cores).
+``--method`` sets ``reconstruct.method`` of the project it makes.  Times
+are one run's on a shared machine: noisy; rerun for a median.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -40,7 +43,12 @@ def video_duration(project: Path) -> float | None:
     return None
 
 
-def report(project: Path, simulate_s: float | None = None) -> dict[str, float | None]:
+def _load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load {one:.2f} (1 min) {five:.2f} (5 min) on {os.cpu_count()} cores"
+
+
+def report(project: Path, simulate_s: float | None = None, load_before: str | None = None) -> dict[str, float | None]:
     """Print the stage shares and the real-time ratio of a project's last run; return the figures."""
     manifest = json.loads((project / "manifest.json").read_text())
     stages = {n: r for n, r in manifest["stages"].items() if r["status"] == "done"}
@@ -56,12 +64,27 @@ def report(project: Path, simulate_s: float | None = None) -> dict[str, float | 
     ratio = total / duration if duration else None
     if duration:
         print(f"video duration {duration:.2f} s; pipeline / video = {ratio:.2f} ({'faster' if ratio < 1 else 'slower'} than real time; goal < 1)")
+    without = total - stages.get("calibrate", {}).get("seconds", 0.0)
+    if duration and "calibrate" in stages:
+        print(f"pipeline without calibrate (once per camera): {without:.2f} s = {without / duration:.2f} x video (goal <= 3)")
     if simulate_s is not None:
         print(f"simulation of the campaign (not part of the pipeline): {simulate_s:.1f} s")
+    print(f"reconstruct.method: {_method(project)}")
+    if load_before is not None:
+        print(f"before the run: {load_before}")
+    print(f"now: {_load()}")
     missing = [s for s in ("calibrate", "ingest", "keyframes", "reconstruct", "ortho", "detect", "evaluate", "report") if s not in stages]
     if missing:
         print(f"stages not in this run (not registered, not applicable or failed): {', '.join(missing)}")
     return {"pipeline_s": total, "video_s": duration, "ratio": ratio}
+
+
+def _method(project: Path) -> str:
+    try:
+        summary = json.loads((project / "reconstruction/summary.json").read_text())
+    except (OSError, ValueError):
+        return "-"
+    return str(summary.get("method", "incremental"))
 
 
 def main() -> None:
@@ -69,6 +92,7 @@ def main() -> None:
     parser.add_argument("project", nargs="?", type=Path, help="a project that has run (else the demo is simulated and run)")
     parser.add_argument("--campaign", type=Path, help="use this campaign instead of simulating the demo")
     parser.add_argument("--work", type=Path, help="folder for the simulated campaign and the project (default: a temporary one)")
+    parser.add_argument("--method", choices=("incremental", "posed"), help="reconstruct.method of the project made (default: the setting's default)")
     args = parser.parse_args()
     if args.project is not None:
         report(args.project)
@@ -90,9 +114,13 @@ def main() -> None:
             t = time.perf_counter()
             simulate_campaign(campaign, campaign_spec("demo"), overwrite=True)
             simulate_s = time.perf_counter() - t
-        project = create_project(work / "project", settings_for_inputs(campaign=read_campaign(campaign)), overwrite=True)
+        settings = settings_for_inputs(campaign=read_campaign(campaign))
+        if args.method:
+            settings = settings.model_copy(update={"reconstruct": settings.reconstruct.model_copy(update={"method": args.method})})
+        project = create_project(work / "project", settings, overwrite=True)
+        before = _load()
         run_everything(project, force=True)
-        report(project.root, simulate_s)
+        report(project.root, simulate_s, before)
 
 
 if __name__ == "__main__":

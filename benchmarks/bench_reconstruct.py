@@ -3,12 +3,14 @@
 Usage::
 
     python benchmarks/bench_reconstruct.py [PROJECT] [--preset demo] [--speed-kph 10] [--length-m 60] [--scale 1.0]
+                                           [--method incremental|posed|both]
 
 With a PROJECT that has run keyframes, only reconstruct runs (forced).
 With ``--campaign DIR`` that campaign is used; without either, a campaign is simulated into a temporary folder and taken through
 calibrate, ingest and keyframes first (not timed).  Prints the summary,
-seconds per key frame, camera-centre RMS against truth/poses.csv and the
-check-point RMSE.
+seconds per key frame (wall and CPU), camera-centre RMS against
+truth/poses.csv, the check-point RMSE and the load; ``--method both`` runs
+``incremental`` then ``posed`` on the same key frames and prints their ratio.
 """
 
 from __future__ import annotations
@@ -16,9 +18,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -76,10 +80,9 @@ def main() -> None:
     ap.add_argument("--length-m", type=float, default=60.0)
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--campaign", type=Path, help="an already simulated campaign to take through the stages (instead of simulating one)")
+    ap.add_argument("--method", choices=("incremental", "posed", "both"), help="reconstruct.method (default: the project's)")
     args = ap.parse_args()
-    from railsight.pipeline import NullProgress
     from railsight.project import open_project
-    from railsight.stages import reconstruct
 
     if args.project is None:
         root = Path(tempfile.mkdtemp(prefix="bench_reconstruct_"))
@@ -89,22 +92,44 @@ def main() -> None:
         project = open_project(project_dir)
         campaign = Path(project.settings().inputs.campaign or project_dir)
     project = open_project(project_dir)
-    started = time.perf_counter()
+    methods = ["incremental", "posed"] if args.method == "both" else [args.method or project.settings().reconstruct.method]
+    figures = {m: _run(project, campaign, m) for m in methods}
+    if len(figures) == 2:
+        inc, pos = figures["incremental"], figures["posed"]
+        print(f"posed / incremental: wall {pos['seconds'] / inc['seconds']:.3f}, CPU {pos['cpu_s'] / inc['cpu_s']:.3f}")
+        for key in ("checkpoint_rmse_m", "centre_rms_m"):
+            print(f"{key}: incremental {inc[key]}  posed {pos[key]}")
+
+
+def _run(project: Any, campaign: Path, method: str) -> dict[str, Any]:
+    """Run reconstruct with ``method`` on the project's key frames; print and return its figures."""
+    from railsight.pipeline import NullProgress
+    from railsight.stages import reconstruct
+
+    settings = project.settings()
+    settings = settings.model_copy(update={"reconstruct": settings.reconstruct.model_copy(update={"method": method})})
+    load = os.getloadavg()[0]
+    started, cpu0 = time.perf_counter(), time.process_time()
     # The stage's own work only (no manifest bookkeeping), so the time is the stage's.
-    report = reconstruct.run(project, project.settings(), NullProgress())
-    seconds = time.perf_counter() - started
+    report = reconstruct.run(project, settings, NullProgress())
+    seconds, cpu = time.perf_counter() - started, time.process_time() - cpu0
     summary = json.loads((project.root / "reconstruction/summary.json").read_text())
     n = summary["total"]
-    print(json.dumps(summary, indent=2))
+    print(f"==== reconstruct.method: {method}")
+    print(json.dumps({k: summary[k] for k in ("registered", "total", "points", "reprojection_px", "gcp_rmse_m", "checkpoint_rmse_m",
+                                              "gnss_rmse_m", "timings") if k in summary}, indent=2))
+    if "posed" in summary:
+        print("posed:", json.dumps(summary["posed"]["mounting"]))
     for w in report.warnings:
         print("warning:", w)
     print(f"key frames: {n}  registered: {summary['registered']} ({100 * summary['registered'] / n:.1f} %)")
-    print(f"seconds: {seconds:.1f}  seconds per key frame: {seconds / n:.3f}")
+    print(f"seconds: {seconds:.1f} (CPU {cpu:.1f})  seconds per key frame: {seconds / n:.3f}")
+    print(f"load: {load:.2f} before, {os.getloadavg()[0]:.2f} after, {os.cpu_count()} cores")
     print(f"check point RMSE: {summary['checkpoint_rmse_m']} m  GCP RMSE: {summary['gcp_rmse_m']} m")
     rms = _centre_rms(campaign, project.root)
     if rms is not None:
         print(f"camera centre RMS vs truth: {rms:.4f} m")
-
+    return {"seconds": seconds, "cpu_s": cpu, "checkpoint_rmse_m": summary["checkpoint_rmse_m"], "centre_rms_m": rms}
 
 if __name__ == "__main__":
     main()

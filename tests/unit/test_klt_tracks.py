@@ -52,7 +52,7 @@ def test_forward_backward_check_cuts_tracks_on_an_unrelated_image() -> None:
     assert len(tracks.common(0, 1)[0]) < 0.1 * 300
 
 
-def _ground_scene(mount: np.ndarray, n_cams: int = 6, step_m: float = 2.0, seed: int = 0) -> tuple:
+def _ground_scene(mount: np.ndarray, n_cams: int = 6, step_m: float = 2.0, seed: int = 0, noise_px: float = 0.2) -> tuple:
     rng = np.random.default_rng(seed)
     heading = np.radians(35.0)
     fwd = np.array([np.sin(heading), np.cos(heading), 0.0])
@@ -72,7 +72,7 @@ def _ground_scene(mount: np.ndarray, n_cams: int = 6, step_m: float = 2.0, seed:
         ok = (xc[:, 2] > 1) & (px[:, 0] >= 0) & (px[:, 0] < 960) & (px[:, 1] >= 0) & (px[:, 1] < 540)
         cam.append(np.full(ok.sum(), i))
         trk.append(np.flatnonzero(ok))
-        uv.append(px[ok] + rng.normal(0, 0.2, (ok.sum(), 2)))
+        uv.append(px[ok] + rng.normal(0, noise_px, (ok.sum(), 2)))
     return k, rot, centres, base, pts, np.concatenate(cam), np.concatenate(trk), np.concatenate(uv)
 
 
@@ -108,7 +108,19 @@ def test_triangulation_with_known_poses_recovers_the_ground() -> None:
     uv[::50] += 25.0  # gross outliers must be dropped, not averaged in
     tri = triangulate_tracks(cam, trk, uv, k, rot, centres)
     assert len(tri.xyz) > 1000
+    # Relative to the range from the nearest camera: forward motion measures depth as range² · σ / (f · baseline).
     err = np.linalg.norm(tri.xyz - pts[tri.track], axis=1)
-    assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05
+    rng = np.min(np.linalg.norm(pts[tri.track][:, None] - centres[None], axis=2), axis=1)
+    rel = err / rng
+    # 0.2 px of noise, 2 m baselines at up to 40 m: a few tenths of a per cent (0.28 % median measured).
+    assert np.median(rel) < 0.005 and np.percentile(rel, 95) < 0.03, (np.median(rel), np.percentile(rel, 95))
     assert not tri.obs[::50].any()
 
+
+
+def test_triangulation_is_exact_without_noise() -> None:
+    mount = _rz_rx_ry(np.radians(-0.7), np.radians(9.0), np.radians(1.0))
+    k, rot, centres, _base, pts, cam, trk, uv = _ground_scene(mount, noise_px=0.0)
+    tri = triangulate_tracks(cam, trk, uv, k, rot, centres)
+    assert len(tri.xyz) > 1000
+    assert np.abs(tri.xyz - pts[tri.track]).max() < 1e-6

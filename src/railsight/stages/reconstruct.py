@@ -60,6 +60,12 @@ How:
    control corrects the model's bending; the other tie points follow by a
    points-only pycolmap BA.  Check points never enter it.
 6. Check points are triangulated in the final model and compared to the survey.
+
+``reconstruct.method: posed`` replaces steps 1-4: KLT tracks between the key
+frames (:mod:`railsight.core.klt_tracks`), every pose from the GNSS position,
+the heading and one camera mounting estimated from the images, the tracks
+triangulated with those poses and bundle-adjusted with the GNSS centres as
+priors (:mod:`railsight.core.posed_mapping`); steps 5-6 run unchanged.
 """
 
 from __future__ import annotations
@@ -1005,16 +1011,14 @@ def _posed_params(cfg: ReconstructSettings) -> tuple[Any, Any, Any]:
     return klt, mount, tri
 
 
-def _posed_images(kf_dir: Path, kfs: _KeyFrames, scale: float, colours: list[NDArray[np.uint8]]) -> Any:
-    """The key frames as (grey, mask) at the KLT resolution, one at a time; each full-size colour image kept for the points' colours."""
+def _posed_images(kf_dir: Path, kfs: _KeyFrames, scale: float) -> Any:
+    """The key frames as (grey, mask) at the KLT resolution, read one at a time (memory flat in the number of key frames)."""
     import cv2
 
     for name in kfs.names:
-        bgr = cv2.imread(str(kf_dir / name), cv2.IMREAD_COLOR)
-        if bgr is None:
+        gray = cv2.imread(str(kf_dir / name), cv2.IMREAD_GRAYSCALE)
+        if gray is None:
             raise InputError(f"{kf_dir / name}: not a readable image", hint="rerun 'railsight keyframes --force'")
-        colours.append(np.asarray(bgr, dtype=np.uint8))
-        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
         m = cv2.imread(str(kf_dir / "masks" / (Path(name).name + ".png")), cv2.IMREAD_GRAYSCALE)
         mask = m if m is not None and m.shape == gray.shape else None
         if scale != 1.0:
@@ -1022,6 +1026,21 @@ def _posed_images(kf_dir: Path, kfs: _KeyFrames, scale: float, colours: list[NDA
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
             mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST) if mask is not None else None
         yield np.asarray(gray, dtype=np.uint8), (None if mask is None else np.asarray(mask, dtype=np.uint8))
+
+
+def _point_colours(kf_dir: Path, names: list[str], image: NDArray[np.int64], uv: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """RGB of each point where it was first seen (OpenCV pixels), each image decoded once at half size (sparse.ply's colours only)."""
+    import cv2
+
+    rgb = np.zeros((len(image), 3), np.uint8)
+    for i in np.unique(image):
+        sel = np.flatnonzero(image == i)
+        bgr = cv2.imread(str(kf_dir / names[int(i)]), cv2.IMREAD_REDUCED_COLOR_2)
+        if bgr is None:
+            continue
+        xy = np.clip(np.round((uv[sel] + 0.5) / 2 - 0.5).astype(int), 0, [bgr.shape[1] - 1, bgr.shape[0] - 1])
+        rgb[sel] = bgr[xy[:, 1], xy[:, 0]][:, ::-1]
+    return rgb
 
 
 def _posed_map(kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress: Progress, timing: _Timing | None) -> _Mapped:
@@ -1044,8 +1063,7 @@ def _posed_map(kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress
     scale = min(1.0, cfg.klt_max_image_size / max(width, height))
     progress.start(None, "KLT tracks")
     t0 = time.time()
-    colours: list[NDArray[np.uint8]] = []
-    tracks = track_sequence(_posed_images(kf_dir, kfs, scale, colours), klt_p)
+    tracks = track_sequence(_posed_images(kf_dir, kfs, scale), klt_p)
     # Back to full-resolution OpenCV pixels.
     tracks.uv = (tracks.uv + 0.5) / scale - 0.5
     uv_cv = tracks.uv
@@ -1084,8 +1102,7 @@ def _posed_map(kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress
     tri = triangulate_tracks(cam_idx[use], tracks.track[use], uv[use], k, np.nan_to_num(rot), np.nan_to_num(kfs.local), tri_p)
     obs_keep = np.zeros(len(cam_idx), bool)
     obs_keep[np.flatnonzero(use)[tri.obs]] = True
-    rec = _posed_model(kfs, k, width, height, rot, known, cam_idx, tracks.track, uv, obs_keep, tri, colours, uv_cv)
-    colours.clear()
+    rec = _posed_model(kf_dir, kfs, k, width, height, rot, known, cam_idx, tracks.track, uv, obs_keep, tri, uv_cv)
     ba = _posed_bundle_adjustment(rec, kfs, cfg)
     t_map = time.time() - t0
     pitch, yaw, roll = mount.angles_deg()
@@ -1105,9 +1122,9 @@ def _posed_map(kf_dir: Path, kfs: _KeyFrames, cfg: ReconstructSettings, progress
 
 
 def _posed_model(
-    kfs: _KeyFrames, k: NDArray[np.float64], width: int, height: int, rot: NDArray[np.float64], known: NDArray[np.bool_],
+    kf_dir: Path, kfs: _KeyFrames, k: NDArray[np.float64], width: int, height: int, rot: NDArray[np.float64], known: NDArray[np.bool_],
     cam_idx: NDArray[np.int64], track: NDArray[np.int64], uv: NDArray[np.float64], obs_keep: NDArray[np.bool_], tri: Any,
-    colours: list[NDArray[np.uint8]], uv_cv: NDArray[np.float64],
+    uv_cv: NDArray[np.float64],
 ) -> Any:
     """A pycolmap Reconstruction of the known poses and the triangulated tracks (one shared PINHOLE camera, one rig)."""
     import pycolmap
@@ -1119,8 +1136,9 @@ def _posed_model(
     rig.add_ref_sensor(camera.sensor_id)
     rec.add_rig(rig)
     point_of_track = {int(t): j for j, t in enumerate(tri.track)}
-    # Per image: its kept observations, in order, as its points2D.
+    # Per point: its (image id, point2D index) elements, and the observation where it was first seen.
     elements: dict[int, list[tuple[int, int]]] = {}
+    first_obs: dict[int, int] = {}
     for i in np.flatnonzero(known):
         image_id = int(i) + 1
         sel = np.flatnonzero((cam_idx == i) & obs_keep)
@@ -1131,19 +1149,17 @@ def _posed_model(
         pts = pycolmap.Point2DList([pycolmap.Point2D(uv[m]) for m in sel])
         rec.add_image(pycolmap.Image(name=kfs.names[i], points2D=pts, camera_id=1, image_id=image_id, frame_id=image_id))
         for p2d, m in enumerate(sel):
-            elements.setdefault(point_of_track[int(track[m])], []).append((image_id, p2d))
-    for j, xyz in enumerate(tri.xyz):
-        els = elements.get(j, [])
-        if len(els) < 2:
-            continue
+            j = point_of_track[int(track[m])]
+            elements.setdefault(j, []).append((image_id, p2d))
+            first_obs.setdefault(j, int(m))
+    kept = [j for j in range(len(tri.xyz)) if len(elements.get(j, [])) >= 2]
+    firsts = np.asarray([first_obs[j] for j in kept], dtype=np.int64)
+    rgb = _point_colours(kf_dir, kfs.names, cam_idx[firsts], uv_cv[firsts]) if kept else np.zeros((0, 3), np.uint8)
+    for j, colour in zip(kept, rgb):
         tr = pycolmap.Track()
-        for image_id, p2d in els:
+        for image_id, p2d in elements[j]:
             tr.add_element(image_id, p2d)
-        # The colour where the point was first seen.
-        image_id, p2d = els[0]
-        x, y = np.clip(np.round(uv_cv[np.flatnonzero((cam_idx == image_id - 1) & obs_keep)[p2d]]).astype(int), 0, [width - 1, height - 1])
-        bgr = colours[image_id - 1][y, x]
-        rec.add_point3D(xyz, tr, np.asarray(bgr[::-1], dtype=np.uint8))
+        rec.add_point3D(tri.xyz[j], tr, colour)
     return rec
 
 

@@ -271,6 +271,9 @@ class ReconstructSettings(_Section):
     posed_min_track_length: int = Field(
         3, ge=2, description="posed: fewest key frames a KLT track must be seen in to become a tie point (shorter ones are many and weak)"
     )
+    posed_max_range_m: float = Field(
+        40.0, gt=0, description="posed: tracks farther than this from the cameras that see them are not triangulated (m)"
+    )
 
 
 class ChunksSettings(_Section):

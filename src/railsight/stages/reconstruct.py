@@ -1007,7 +1007,9 @@ def _posed_params(cfg: ReconstructSettings) -> tuple[Any, Any, Any]:
         )
     klt = KltParams(max_corners=cfg.klt_max_corners, window_px=cfg.klt_window_px, fb_max_px=cfg.klt_fb_max_px)
     mount = MountParams(min_baseline_m=cfg.mount_min_baseline_m, max_baseline_m=cfg.mount_max_baseline_m, seed=max(cfg.seed, 0))
-    tri = TriangulationParams(max_reproj_px=cfg.posed_max_reproj_px, min_angle_deg=cfg.posed_min_angle_deg, min_views=cfg.posed_min_track_length)
+    tri = TriangulationParams(max_reproj_px=cfg.posed_max_reproj_px, min_angle_deg=cfg.posed_min_angle_deg, min_views=cfg.posed_min_track_length,
+        max_range_m=cfg.posed_max_range_m,
+    )
     return klt, mount, tri
 
 

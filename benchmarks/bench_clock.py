@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/bench_clock.py [--seeds 1 2 3] [--errors 0 0.25 0.5 -0.5] [--speed-variation 0 0.08] [--keep DIR]
     python benchmarks/bench_clock.py --pending [--late 0 4 -4] [--seeds 1 2 3]   # no sync source, GCPs fix the clock
+    python benchmarks/bench_clock.py --curve [--speeds 30 10] [--seeds 1 2]       # constant speed on a curve: heading-rate sync
 
 For every seed and speed variation (0: constant speed, the paper's choice)
 a ``test-recon``-like campaign (36 m at 10 km/h, a target every 6 m) is
@@ -23,6 +24,12 @@ in the middle of the log) is off by about half that.  Measured (``--pending
 +3.77, -0.04 ms, check points 0.0165, 0.0147, 0.0266 m (worst 3.77 ms and
 0.0266 m; seed 3 leaves out GCP 6, seen in 3 far key frames).  Figures of
 the issue: |clock error| <= 5 ms and check points <= 0.03 m.
+
+``--curve``: constant speed on ``test-curve``'s corridor (60 m, a 300 m
+curve between two transitions), no creation time, no clock set: ingest's
+sync comes from the heading rate (the curve's entry and exit).  Printed per
+run besides the above: ingest's sync error and its sigma, and the error in
+sigmas (honest: within about 2); then the worst of those too.
 """
 
 from __future__ import annotations
@@ -52,7 +59,7 @@ def _trim_log(nmea: Path, out: Path, late_s: float) -> Path:
     return out
 
 
-def _one(campaign: Path, root: Path, error_s: float | None, late_s: float = 0.0) -> dict[str, float | str]:
+def _one(campaign: Path, root: Path, error_s: float | None, late_s: float = 0.0, keep_log: bool = False) -> dict[str, float | str]:
     from railsight.config import settings_for_inputs
     from railsight.errors import RailsightError
     from railsight.io.campaign import read_campaign
@@ -63,7 +70,7 @@ def _one(campaign: Path, root: Path, error_s: float | None, late_s: float = 0.0)
     settings = settings_for_inputs(campaign=read_campaign(campaign))
     if error_s is not None:
         settings = settings.model_copy(update={"ingest": settings.ingest.model_copy(update={"clock_offset_s": truth + error_s})})
-    else:
+    elif not keep_log:
         log = _trim_log(campaign / "gnss.nmea", root.parent / f"{root.name}.nmea", late_s)
         settings = settings.model_copy(update={"inputs": settings.inputs.model_copy(update={"gnss": [str(log)]})})
     project = create_project(root, settings)
@@ -74,7 +81,13 @@ def _one(campaign: Path, root: Path, error_s: float | None, late_s: float = 0.0)
     except RailsightError as exc:
         return {"failed": str(exc), "seconds": time.time() - t0}
     s = json.loads((root / "reconstruction/summary.json").read_text())
+    sync = json.loads((root / "ingest/ingest.json").read_text())["videos"][0]
     return {
+        "sync_error_s": sync["clock_offset_s"] - truth, "sync_sigma_s": sync["clock_sigma_s"], "sync_source": sync["clock_source"],
+        "iterations": max(
+            (int(m.get("iterations", -1)) for m in (json.loads((root / "reconstruction/georef.json").read_text()).get("gcp") or {})
+             .get("bundle_adjustment", {}).values() if isinstance(m, dict)), default=-1,
+        ),
         "prior_error_s": s["clock_prior_s"] - truth, "prior_source": s["clock_prior_source"],
         "clock_error_ms": (s["clock_offset_s"] - truth) * 1000, "clock_sigma_ms": (s.get("clock_sigma_s") or math.nan) * 1000,
         "gnss_sigma_m": s.get("gnss_sigma_m") or math.nan, "checkpoint_rmse_m": s.get("checkpoint_rmse_m") or math.nan,
@@ -90,7 +103,12 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="work folder to keep (default: a temporary one)")
     ap.add_argument("--pending", action="store_true", help="constant speed, no creation time, no clock set: the GCPs fix it")
     ap.add_argument("--late", type=float, nargs="+", default=[0.0, 4.0, -4.0], help="with --pending: seconds cut from the log's start (<0: end)")
+    ap.add_argument("--curve", action="store_true", help="constant speed on a curved corridor, no creation time, no clock set")
+    ap.add_argument("--speeds", type=float, nargs="+", default=[30.0, 10.0], help="with --curve: train speeds (km/h)")
     args = ap.parse_args()
+    if args.curve:
+        _curve(args)
+        return
     if args.pending:
         args.speed_variation = [0.0]
 
@@ -120,7 +138,7 @@ def main() -> None:
                     print(f"seed {seed} var {var:g} {'late' if args.pending else 'error'} {err:+.2f} s: "
                           f"prior {r['prior_error_s']:+.3f} s ({r['prior_source']}), clock {r['clock_error_ms']:+.2f} ms (sigma {r['clock_sigma_ms']:.2f}), "
                           f"GNSS sigma {r['gnss_sigma_m']:.3f} m, check points {r['checkpoint_rmse_m']:.4f} m, "
-                          f"rejected GCPs {r['rejected']}, {r['seconds']:.0f} s", flush=True)
+                          f"rejected GCPs {r['rejected']}, GCP adjustment {r['iterations']} evaluations, {r['seconds']:.0f} s", flush=True)
     ok = [r for r in rows if "failed" not in r]
     print(f"\n{len(rows)} runs, {len(rows) - len(ok)} failed")
     if ok:
@@ -131,6 +149,46 @@ def main() -> None:
             f"worst check points: {wp['checkpoint_rmse_m']:.4f} m (seed {wp['seed']}, var {wp['speed_variation']:g}, "
             f"error {wp['error_s']:+g} s); figure <= 0.03 m"
         )
+    print(f"work folder: {root}")
+
+
+def _curve(args: argparse.Namespace) -> None:
+    """``--curve``: the heading-rate sync before reconstruct, and the clock after it, worst case printed."""
+    from railsight.sim.campaign import simulate_campaign
+    from railsight.sim.presets import campaign_spec
+
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_clock_curve_"))
+    rows = []
+    for seed in args.seeds:
+        for kph in args.speeds:
+            spec = dataclasses.replace(
+                campaign_spec("test-curve"), seed=seed, speed_kph=kph, speed_variation=0.0, creation_time="absent"
+            )
+            camp = root / f"curve_s{seed}_{kph:g}kph"
+            if not (camp / "campaign.json").is_file():
+                simulate_campaign(camp, spec, overwrite=True)
+            r = _one(camp, root / f"p_curve_s{seed}_{kph:g}kph", None, keep_log=True)
+            r.update(seed=seed, kph=kph)
+            rows.append(r)
+            if "failed" in r:
+                print(f"seed {seed} {kph:g} km/h: FAILED {r['failed']}", flush=True)
+                continue
+            print(
+                f"seed {seed} {kph:g} km/h: sync {r['sync_error_s']:+.3f} s (sigma {r['sync_sigma_s']:.3f} s, "
+                f"{abs(r['sync_error_s']) / r['sync_sigma_s']:.2f} sigma, {r['sync_source']}), clock after reconstruct "
+                f"{r['clock_error_ms']:+.2f} ms, check points {r['checkpoint_rmse_m']:.4f} m, GCP adjustment "
+                f"{r['iterations']} evaluations, {r['seconds']:.0f} s", flush=True,
+            )
+    ok = [r for r in rows if "failed" not in r]
+    print(f"\n{len(rows)} runs, {len(rows) - len(ok)} failed")
+    if ok:
+        ws = max(ok, key=lambda r: abs(r["sync_error_s"]) / r["sync_sigma_s"])
+        wc = max(ok, key=lambda r: abs(r["clock_error_ms"]))
+        wp = max(ok, key=lambda r: r["checkpoint_rmse_m"])
+        print(f"worst sync: {ws['sync_error_s']:+.3f} s = {abs(ws['sync_error_s']) / ws['sync_sigma_s']:.2f} sigma "
+              f"(seed {ws['seed']}, {ws['kph']:g} km/h); honest within about 2 sigma")
+        print(f"worst clock: {wc['clock_error_ms']:+.2f} ms (seed {wc['seed']}, {wc['kph']:g} km/h); figure <= 5 ms")
+        print(f"worst check points: {wp['checkpoint_rmse_m']:.4f} m (seed {wp['seed']}, {wp['kph']:g} km/h); figure <= 0.03 m")
     print(f"work folder: {root}")
 
 

@@ -224,8 +224,8 @@ def adjust_bundle(
         SciPy robust loss and its scale in sigma units (applied to every
         whitened residual: mismatched tie points and GNSS outliers both lose weight).
     max_nfev
-        Most solver iterations per solve (the plain pass, and each reweighted
-        solve of the robust pass).
+        Most solver iterations of the plain pass, and of each reweighted solve
+        of the robust pass (which has twice this in all).
     ftol
         Convergence: the cost changes by less than this fraction.  The cost is
         half the chi-square of the whitened residuals, so 1e-6 of it is far
@@ -419,7 +419,10 @@ def adjust_bundle(
         # 100 iterations unconverged).
         cost = _robust_cost(fun(x), loss, loss_scale)
         converged = False
+        budget = 2 * max_nfev  # the whole robust pass: at most twice one solve's
         for _ in range(irls_rounds):
+            if budget <= 0:
+                break
             sw = np.sqrt(_irls_weights(fun(x), loss, loss_scale))
 
             def wfun(x: Array, sw: Array = sw) -> Array:
@@ -428,8 +431,9 @@ def adjust_bundle(
             def wjac(x: Array, sw: Array = sw) -> sparse.csr_matrix:
                 return sparse.csr_matrix(sparse.diags(sw) @ jac(x))
 
-            sol = least_squares(wfun, x, jac=wjac, max_nfev=max_nfev, **opts)
+            sol = least_squares(wfun, x, jac=wjac, max_nfev=min(max_nfev, budget), **opts)
             nfev += int(sol.nfev)
+            budget -= int(sol.nfev)
             new_cost = _robust_cost(fun(sol.x), loss, loss_scale)
             if new_cost <= cost:
                 x = sol.x

@@ -498,6 +498,17 @@ def offset_from_heading_rate(
         grow with inverse depth), the estimate is a prior of this width
         (reconstruct refines it), not a final sync.
 
+        Re-measured against the truth poses (issue 15, constant speed, no
+        creation time): 60 m at 30 km/h, sync -0.177 s (seen yaw 0.146 s
+        behind the camera's true yaw rate, GNSS heading rate 0.011 s ahead
+        of it; the camera's true sideways velocity runs 0.133 s behind its
+        yaw rate, as a body steered by a 12 m chord predicts, 0.168 s);
+        40 m at 30 km/h, -0.777 s (seen yaw 0.217 s behind, and the GNSS
+        heading rate 0.388 s behind the true yaw: one curve entry in a 5 s
+        clip); 40 m at 10 km/h, +0.588 s.  A correction by the chord model's
+        mean lag (``chord / (12 speed)``) gave -0.057, -0.657 and +0.948 s:
+        not made.  The true errors lie within 1.6 sigma of this default.
+
     Returns
     -------
     ClockOffset

@@ -105,6 +105,7 @@ def main() -> None:
     ap.add_argument("--late", type=float, nargs="+", default=[0.0, 4.0, -4.0], help="with --pending: seconds cut from the log's start (<0: end)")
     ap.add_argument("--curve", action="store_true", help="constant speed on a curved corridor, no creation time, no clock set")
     ap.add_argument("--speeds", type=float, nargs="+", default=[30.0, 10.0], help="with --curve: train speeds (km/h)")
+    ap.add_argument("--gcp-spacing", type=float, default=10.0, help="with --curve: metres between targets (the preset's 25 m leaves 2 GCPs)")
     args = ap.parse_args()
     if args.curve:
         _curve(args)
@@ -162,12 +163,13 @@ def _curve(args: argparse.Namespace) -> None:
     for seed in args.seeds:
         for kph in args.speeds:
             spec = dataclasses.replace(
-                campaign_spec("test-curve"), seed=seed, speed_kph=kph, speed_variation=0.0, creation_time="absent"
+                campaign_spec("test-curve"), seed=seed, speed_kph=kph, speed_variation=0.0, creation_time="absent",
+                gcp_spacing_m=args.gcp_spacing,
             )
-            camp = root / f"curve_s{seed}_{kph:g}kph"
+            camp = root / f"curve_s{seed}_{kph:g}kph_gcp{args.gcp_spacing:g}m"
             if not (camp / "campaign.json").is_file():
                 simulate_campaign(camp, spec, overwrite=True)
-            r = _one(camp, root / f"p_curve_s{seed}_{kph:g}kph", None, keep_log=True)
+            r = _one(camp, root / f"p_{camp.name}", None, keep_log=True)
             r.update(seed=seed, kph=kph)
             rows.append(r)
             if "failed" in r:

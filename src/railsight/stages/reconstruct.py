@@ -718,10 +718,16 @@ def _adjust_model(
         # The points left out follow the new poses: points-only BA with every pose fixed.
         _refine_points_only(rec, cfg)
     rec.update_point_3d_errors()
+    # A point the new poses leave degenerate (seen: one two-view point at 6.7e153 px, the
+    # model's mean error with it) goes, by the mapper's own filter (pycolmap's default).
+    max_err = float(pycolmap.IncrementalPipelineOptions().mapper.filter_max_reproj_error)
+    bad = [pid for pid, p in rec.points3D.items() if not (math.isfinite(p.error) and p.error <= max_err)]
+    for pid in bad:
+        rec.delete_point3D(pid)
     report: dict[str, Any] = {
         **res.to_dict(), "control_points": len({gids[i] for i in gp}), "control_observations": len(gc),
         "tie_points": len(pids), "cameras": len(image_ids), "gnss_shift_m": [round(float(v), 4) for v in priors.shift],
-        "gnss_sigma_m": summary_number(priors.sigma_m), "seconds": round(time.time() - t0, 3),
+        "gnss_sigma_m": summary_number(priors.sigma_m), "points_dropped": len(bad), "seconds": round(time.time() - t0, 3),
     }
     if priors.design is not None:
         report["corrections_delta"] = [float(v) for v in res.params]

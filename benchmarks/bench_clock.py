@@ -29,7 +29,11 @@ the issue: |clock error| <= 5 ms and check points <= 0.03 m.
 curve between two transitions), no creation time, no clock set: ingest's
 sync comes from the heading rate (the curve's entry and exit).  Printed per
 run besides the above: ingest's sync error and its sigma, and the error in
-sigmas (honest: within about 2); then the worst of those too.
+sigmas (honest: within about 2); then the worst of those too.  Measured
+(``--curve --speeds 30 --seeds 1``, a target every 10 m): sync -0.181 s
+(0.36 sigma), clock after reconstruct +0.30 ms, check points 0.0110 m, the
+GCP adjustment converged in 25 evaluations.  With the preset's 25 m spacing
+(2 GCPs, no clock fit) the check points are 1.54 m.
 """
 
 from __future__ import annotations

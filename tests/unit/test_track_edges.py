@@ -94,3 +94,36 @@ def test_gauge_every_metre_where_one_rail_lost_its_stations(which: str) -> None:
     # the widening is measured in the hole as elsewhere
     assert np.allclose(trk.gauge_mm[in_hole], 1445.0, atol=0.5), trk.gauge_mm[in_hole]
     assert np.allclose(trk.gauge_mm[(at < 8.0) | (at > 13.0)], 1435.0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("head_mm", "band", "shift", "ground"),
+    [
+        pytest.param(66.0, 0.6, 0.1, 150.0, id="66mm-band0.6-shift0.1-ground-lighter"),
+        pytest.param(70.0, 0.5, -0.12, 60.0, id="70mm-band0.5-shift-0.12-ground-darker"),
+        pytest.param(74.0, 0.45, 0.0, 150.0, id="74mm-band0.45-centred", marks=pytest.mark.xfail(
+            strict=True, raises=AssertionError,
+            reason="issue 14 open: a centred band leaves width, blur and band edges trading off; measured 7.06 px for 7.4 (the grid search's valley)",
+        )),
+    ],
+)
+def test_head_edges_beyond_a_narrow_polished_band_off_the_centre(head_mm: float, band: float, shift: float, ground: float) -> None:
+    """A polished band narrower than the head and off its centre: the head's shoulders, not the band, give its edges."""
+    st = DetectSettings(smooth_m=0.0, extend_m=0.0)  # nominal head 72 mm: the real one differs
+    w = head_mm / 1000.0 / GSD
+    theta = math.radians(70.0)
+    rho = 160.4
+    layers = [([rho], w, 100.0), ([rho + shift * w], band * w, 210.0)]  # the head's rusty top, then its band
+    img = cv2.GaussianBlur(bands((320, 320), theta, layers, ground, s=16), (0, 0), 0.8)
+    noise = np.random.default_rng(5).normal(0.0, 2.0, img.shape).astype(np.float32)
+    d = np.array([-math.sin(theta), math.cos(theta)])
+    p0 = rho * np.array([math.cos(theta), math.sin(theta)])
+    guess = np.array([p0 - 120 * d, p0 + 120 * d]) + 1.0 * np.array([math.cos(theta), math.sin(theta)])
+    piece = tc.refine_rail((img + noise).astype(np.float32), np.ones(img.shape, bool), guess, GSD, track_params(st).profile)
+    assert piece is not None and len(piece) >= 10
+    width = np.hypot(*(piece.left - piece.right).T)
+    centre = rc.normal_distance(rho, theta, piece.centre[:, 0], piece.centre[:, 1])
+    # The band's centre ± 36 mm (what the head got before) is shift·w (up to 0.9 px) and 72 - head_mm off.
+    # 0.3 px = 3 mm at 1 cm on the width; the synthetic profiles without texture land within 0.1 px.
+    assert abs(float(np.median(width)) - w) <= 0.3, (np.median(width), w)
+    assert abs(float(np.median(centre))) <= 0.2, np.median(centre)

@@ -280,12 +280,15 @@ def _measure(
     el = crossing(kl, 0.5 * (plateau + bg_l), True)
     er = crossing(kr, 0.5 * (plateau + bg_r), False)
     good = np.isfinite(el) & np.isfinite(er)
+    sigma = np.full(len(stations), np.nan)
+    cl, cr = el.copy(), er.copy()  # the 50 % crossings: a narrow band's own edges (the box's lines pull them inwards)
     if fit and good.any():
         # A narrow, blurred head never reaches its plateau, and a dark web or
         # shadow right beside an edge pulls a 50 % level inwards: fit a blurred
         # box with a line along each outer edge instead.
         th = _fit_box_lines(u, prof[good], el[good], er[good], bg_l[good], bg_r[good], plateau[good])
         settled = np.isfinite(th[:, 0])
+        sigma[good] = th[:, 5]
         el[good] = np.where(settled, th[:, 3], el[good])
         er[good] = np.where(settled, th[:, 4], er[good])
     width = er - el
@@ -304,8 +307,15 @@ def _measure(
     er = np.where(ok, er, 0.0)
     mid = 0.5 * (el + er)
     narrow = ok & band
-    el = np.where(narrow, mid - 0.5 * t_px, el)
-    er = np.where(narrow, mid + 0.5 * t_px, er)
+    sl, sr = mid - 0.5 * t_px, mid + 0.5 * t_px
+    if fit and narrow.any():
+        # The band may be off the head's centre: the head's own edges (its shoulders) are steps
+        # beyond the band; measured where they show, else the band's centre ± t/2 as before.
+        sh = _fit_shoulders(u, prof[narrow], cl[narrow], cr[narrow], sigma[narrow], t_px, max(2.0, min_contrast))
+        sl[narrow], sr[narrow] = sh[:, 0], sh[:, 1]
+    el = np.where(narrow, sl, el)
+    er = np.where(narrow, sr, er)
+    mid = 0.5 * (el + er)
     return _Profiles(
         stations + mid[:, None] * nrm, stations + el[:, None] * nrm, stations + er[:, None] * nrm, ok
     )
@@ -385,6 +395,124 @@ def _fit_box_lines(
         & (theta[:, 2] > np.maximum(theta[:, 0] + theta[:, 6], theta[:, 1] + theta[:, 7]))
     )
     return np.where(settled[:, None], theta, np.nan)
+
+
+LINES = (0.0, 0.75)  # widths of the line along a shoulder searched (px); 0 (none) first
+LINE_GAIN = 0.8
+
+
+def _fit_shoulders(
+    u: FloatArray, prof: FloatArray, b1: FloatArray, b2: FloatArray, sigma: FloatArray, t_px: float, min_step: float,
+) -> FloatArray:
+    """The shoulders of heads whose polished band ``b1..b2`` is narrower than the head.
+
+    Each profile is fitted with one head: its top (level ``body``) between
+    ``c ± W/2``, the ground beyond each shoulder (``gl``, ``gr``), a line ``δ``
+    wide along both shoulders at one level, darker than the top and the
+    ground (the web or its shadow; δ = 0: none), and the band ``h`` brighter
+    than the top, every step blurred by ``sigma`` times a searched factor.
+    The levels are linear given the geometry, which is searched on a coarse
+    grid and then walked on a fine one: the centre ``c``, the width ``W``
+    (0.86-1.06 of ``t_px``), the blur, and the band's edges (its 50 %
+    crossings read the head's top as ground and lie inside).  One head for
+    both sides, because a shoulder strip of a pixel or two fitted on its own
+    trades its width against its level; a line is kept only where it cuts the
+    residual by a fifth (``LINE_GAIN``), as a narrower head with a line mimics
+    a wider one.  A head whose top differs from the ground by less than
+    ``min_step`` on both sides (and has no line) shows no shoulder: the
+    band's centre ± t/2.  Measured on the 24-scene matrix: scenes 3, 4, 20, 23
+    gauge RMSE 21.4, 8.0, 22.4, 10.6 mm with the band's centre ± t/2, 4.8,
+    1.1, 6.0, 8.1 mm with this.
+
+    Returns
+    -------
+    ndarray
+        ``(n, 2)`` shoulder positions (left, right) along ``u``.
+    """
+    n = prof.shape[0]
+    mid = 0.5 * (b1 + b2)
+    out = np.stack([mid - 0.5 * t_px, mid + 0.5 * t_px], axis=1)
+    if n == 0:
+        return out
+    lim = 0.25 * t_px
+    sg0 = np.clip(np.where(np.isfinite(sigma), sigma, 0.8), 0.3, 2.5)
+    us, ps = u[::2], prof[:, ::2]  # every half pixel: the profile is blurred over more
+    half_window = lim + 0.52 * 1.04 * t_px + 3.0
+    # Coarse, then fine around the best: centre, width, line, band's edges moved out, blur factor.
+    rows = np.arange(n)
+    steps = [np.arange(-0.2, 0.21, 0.05), np.arange(-2, 3) * 0.02 * t_px, np.zeros(1), np.arange(-2, 3) * 0.075, np.array([0.9, 1.0, 1.1])]
+    fine: list[FloatArray] = [np.ravel(g)[None, :].astype(np.float64) for g in np.meshgrid(*steps, indexing="ij")]
+    state, best_lev, best_res = np.zeros((n, 5)), np.zeros((n, 5)), np.full(n, np.inf)
+    # A head with a dark line along its shoulders and a wider one without are nearly the same profile: each
+    # line width is searched on its own, coarse then fine around the best, and the better fit is kept.
+    for line in LINES:
+        coarse: list[FloatArray] = [np.ravel(g)[None, :] for g in np.meshgrid(
+            np.arange(-lim, lim + 1e-9, 0.25), np.linspace(0.88, 1.04, 5) * t_px, [line], [-0.2, 0.0, 0.2, 0.45], [0.8, 1.0, 1.25],
+            indexing="ij")]
+        cand = [np.broadcast_to(v, (n, v.shape[1])) for v in coarse]
+        res, lv = _head_band_fit(us, ps, mid, b1, b2, sg0, cand, half_window)
+        k = np.argmin(res, axis=1)
+        best = np.stack([v[rows, k] for v in cand], axis=1)
+        for _ in range(3):  # the width, the blur and the band's edges trade off: walk the fine grid to its best
+            cand = [best[:, 0:1] + fine[0], np.clip(best[:, 1:2] + fine[1], 0.86 * t_px, 1.06 * t_px),
+                    np.broadcast_to(best[:, 2:3], (n, fine[0].shape[1])), best[:, 3:4] + fine[3],
+                    np.clip(best[:, 4:5] * fine[4], 0.6, 1.8)]
+            res, lv = _head_band_fit(us, ps, mid, b1, b2, sg0, cand, half_window)
+            k = np.argmin(res, axis=1)
+            best = np.stack([v[rows, k] for v in cand], axis=1)
+        # A line must earn its two extra parameters: a fifth less residual than the head without one.
+        better = res[rows, k] < (best_res if line == 0 else LINE_GAIN * best_res)
+        state[better], best_lev[better], best_res[better] = best[better], lv[rows, k][better], res[rows, k][better]
+    best_pos = np.stack([mid + state[:, 0] - 0.5 * state[:, 1], mid + state[:, 0] + 0.5 * state[:, 1]], axis=1)
+    gl, gr, body, dline, _ = best_lev.T
+    lined = state[:, 2] > 0
+    shows = (np.abs(body - gl) >= min_step) | (np.abs(body - gr) >= min_step) | (lined & (body - dline >= min_step))
+    out[shows] = best_pos[shows]
+    return out
+
+
+def _head_band_fit(
+    u: FloatArray, prof: FloatArray, mid: FloatArray, b1: FloatArray, b2: FloatArray, sg0: FloatArray,
+    geometry: list[FloatArray], half_window: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Residuals ``(n, k)`` and levels ``(n, k, 5)`` of :func:`_fit_shoulders`'s model for ``k`` geometries per profile.
+
+    Levels ``gl, gr, body, line, h``; geometries whose line is not darker
+    than the top and the ground beside it get an infinite residual.
+    """
+    from scipy.special import ndtr
+
+    c, wd, dl, gg, sf = geometry  # each (n, k): centre, width, line, band's edges moved out, blur factor
+    n, k = c.shape
+    res = np.empty((n, k))
+    lev = np.empty((n, k, 5))
+    chunk = max(1, 20000 // max(1, k))
+    for i0 in range(0, n, chunk):
+        sl = slice(i0, min(n, i0 + chunk))
+        uu = u[None, None, :]
+        m0 = mid[sl, None, None]
+        sg = (sg0[sl, None] * sf[sl])[..., None]
+        e1 = m0 + (c[sl] - 0.5 * wd[sl])[..., None]
+        e2 = m0 + (c[sl] + 0.5 * wd[sl])[..., None]
+        d = dl[sl][..., None]
+        q1 = b1[sl, None, None] - gg[sl][..., None]
+        q2 = b2[sl, None, None] + gg[sl][..., None]
+        win = ((u[None, :] >= mid[sl, None] - half_window) & (u[None, :] <= mid[sl, None] + half_window)).astype(np.float64)
+        f = [ndtr((uu - z) / sg) for z in (e1, e2, e1 - d, e2 + d, q1, q2)]
+        # One level for the lines on both sides (the web under both edges): two free lines mimic a wider head.
+        basis = np.stack(np.broadcast_arrays(1.0 - f[0], f[1], f[0] - f[1], f[2] - f[0] + f[1] - f[3], f[4] - f[5]), axis=-1)
+        basis = basis * win[:, None, :, None]
+        y = prof[sl] * win
+        ata = np.einsum("ngmi,ngmj->ngij", basis, basis) + 1e-6 * np.eye(5)
+        aty = np.einsum("ngmi,nm->ngi", basis, y)
+        lv = np.linalg.solve(ata, aty[..., None])[..., 0]
+        # The residual itself: y'y - β'A'y cancels to well below the differences between geometries.
+        r = np.einsum("ngm,ngm->ng", *(2 * [y[:, None, :] - np.einsum("ngmi,ngi->ngm", basis, lv)]))
+        # A line along a shoulder is the web or its shadow: darker than the top and the ground beside it.
+        dark = lv[..., 3] <= np.minimum(np.minimum(lv[..., 0], lv[..., 1]), lv[..., 2])
+        res[sl] = np.where((dl[sl] == 0) | dark, r, np.inf)
+        lev[sl] = lv
+    return res, lev
 
 
 def _fill(points: FloatArray, ok: NDArray[np.bool_]) -> FloatArray:

@@ -396,7 +396,9 @@ class DetectionScore:
     rail_rmse_m
         RMS distance of the detected rail centre lines (sampled every 5 cm)
         from the nearest true rail-head centre line, over the samples within
-        0.2 m of one (farther ones are false detections, counted below).
+        0.2 m of one (farther ones are false detections, counted below) whose
+        nearest true point is not a rail's end (samples beyond the truth's
+        ends are no lateral error).
     gauge_rmse_mm
         RMS of detected minus true gauge at the gauge points (true gauge at
         the chainage of the nearest true centre line point).
@@ -438,6 +440,7 @@ def score_detection(
     import shapely
 
     true_lines = shapely.MultiLineString([shapely.LineString(v) for v in truth.rails.values()])
+    singles = [shapely.LineString(v) for v in truth.rails.values()]
     det = [np.asarray(r, float) for r in rails if len(r) >= 2]
     err: list[float] = []
     longest = 0.0
@@ -447,7 +450,14 @@ def score_detection(
         k = max(2, int(line.length / 0.05) + 1)
         pts = shapely.line_interpolate_point(line, np.linspace(0.0, line.length, k))
         dist = shapely.distance(true_lines, pts)
-        err += list(dist[dist <= 0.2])
+        # A sample whose nearest true point is a rail's end lies beyond the truth (the ortho runs on past it):
+        # its distance is along the rail, not lateral, so it is no centre-line error.
+        each = np.stack([shapely.distance(t, pts) for t in singles])
+        nearest = np.argmin(each, axis=0)
+        along = np.array([singles[j].project(q) for j, q in zip(nearest, pts, strict=True)])
+        length = np.array([singles[j].length for j in nearest])
+        beyond = (along <= 1e-9) | (along >= length - 1e-9)
+        err += list(dist[(dist <= 0.2) & ~beyond])
         far = dist > 0.1
         if far.any():
             idx = np.flatnonzero(far)

@@ -37,21 +37,21 @@ SCENES = scene_matrix(24, seed=0)
 # Scenes that miss a figure with the present detector (measured; strict: one that starts passing must leave this list).
 # What misses, as measured on the merged detector (found %, RMSE in GSD, gauge RMSE mm), or the step that lost the rails.
 MISSED = {
-    "scene-1": "gauge 5.6 mm at 0.89 cm (found 99.7 %, RMSE 0.29 GSD, gauge 5.6 mm, bias -4.0)",
+    "scene-1": "gauge 5.3 mm at 0.89 cm (found 99.7 %, RMSE 0.29 GSD, gauge 5.3 mm, bias -4.5)",
     "scene-2": "found 97.0 % at 1.22 cm (found 97.0 %, RMSE 0.04 GSD, gauge 1.4 mm)",
-    "scene-3": "found 88.5 %; gauge 4.8 mm at 0.65 cm (found 88.5 %, RMSE 0.11 GSD, gauge 4.8 mm, bias -4.7): polished band off the head's centre, foot visible",
+    "scene-3": "found 88.5 %; gauge 4.8 mm at 0.65 cm (found 88.5 %, RMSE 0.11 GSD, gauge 4.8 mm, bias -4.8): polished band off the head's centre, foot visible",
     "scene-7": "nothing at 0.70 cm: lost at the sub-pixel profiles (the rust heads show no contrast on the grey: median 0 levels)",
     "scene-8": "nothing at 1.81 cm: lost at the sub-pixel profiles (no head of the expected width and contrast)",
     "scene-9": "gauge 4.1 mm at 0.61 cm (found 99.7 %, RMSE 0.20 GSD, gauge 4.1 mm, bias +4.1)",
     "scene-10": "found 95.0 % at 2.78 cm (found 95.0 %, RMSE 0.05 GSD, gauge 6.9 mm)",
-    "scene-11": "found 58.7 %; RMSE 1.10 GSD; gauge 32.5 mm at 1.83 cm (found 58.7 %, RMSE 1.10 GSD, gauge 32.5 mm, bias -9.1)",
+    "scene-11": "found 52.4 %; RMSE 1.46 GSD; gauge 28.2 mm at 1.83 cm (found 52.4 %, RMSE 1.46 GSD, gauge 28.2 mm, bias -10.8)",
     "scene-12": "nothing at 2.90 cm: lost at pairing",
     "scene-13": "nothing at 1.21 cm: lost at tracks (the paired stretches are shorter than detect.min_track_m)",
     "scene-18": "gauge 5.7 mm at 1.25 cm (found 98.1 %, RMSE 0.12 GSD, gauge 5.7 mm, bias +5.7)",
     "scene-19": "nothing at 2.59 cm: lost at the bootstrap (no heads paired on the grey)",
-    "scene-20": "RMSE 0.73 GSD; gauge 6.0 mm at 0.88 cm (found 98.4 %, RMSE 0.73 GSD, gauge 6.0 mm, bias +5.6): polished band at the gauge-side edge, filled no-data beside it",
-    "scene-22": "found 49.6 %; one track of two; gauge 8.6 mm at 1.19 cm (found 49.6 %, RMSE 0.17 GSD, gauge 8.6 mm, bias -8.6)",
-    "scene-23": "gauge 8.1 mm at 0.98 cm (found 100.0 %, RMSE 0.36 GSD, gauge 8.1 mm, bias -8.1): polished band off the head's centre, head top as bright as the ground beside it",
+    "scene-20": "found 97.2 %; RMSE 0.53 GSD; gauge 5.9 mm at 0.88 cm (found 97.2 %, RMSE 0.53 GSD, gauge 5.9 mm, bias +5.9): polished band at the gauge-side edge, filled no-data beside it",
+    "scene-22": "found 49.6 %; one track of two; gauge 8.8 mm at 1.19 cm (found 49.6 %, RMSE 0.17 GSD, gauge 8.8 mm, bias -8.8)",
+    "scene-23": "gauge 9.0 mm at 0.98 cm (found 100.0 %, RMSE 0.36 GSD, gauge 9.0 mm, bias -8.9): polished band off the head's centre, head top as bright as the ground beside it",
 }
 
 

@@ -101,10 +101,7 @@ def test_gauge_every_metre_where_one_rail_lost_its_stations(which: str) -> None:
     [
         pytest.param(66.0, 0.6, 0.1, 150.0, id="66mm-band0.6-shift0.1-ground-lighter"),
         pytest.param(70.0, 0.5, -0.12, 60.0, id="70mm-band0.5-shift-0.12-ground-darker"),
-        pytest.param(74.0, 0.45, 0.0, 150.0, id="74mm-band0.45-centred", marks=pytest.mark.xfail(
-            strict=True, raises=AssertionError,
-            reason="issue 14 open: a centred band leaves width, blur and band edges trading off; measured 7.06 px for 7.4 (the grid search's valley)",
-        )),
+        pytest.param(74.0, 0.45, 0.0, 150.0, id="74mm-band0.45-centred"),
     ],
 )
 def test_head_edges_beyond_a_narrow_polished_band_off_the_centre(head_mm: float, band: float, shift: float, ground: float) -> None:

@@ -399,6 +399,7 @@ def _fit_box_lines(
 
 LINES = (0.0, 0.75)  # widths of the line along a shoulder searched (px); 0 (none) first
 LINE_GAIN = 0.8
+SHOULDER_SAMPLES = 8  # most stations per call on which the whole head geometry is searched (2 for a walk's batch)
 
 
 def _fit_shoulders(
@@ -422,7 +423,9 @@ def _fit_shoulders(
     ``min_step`` on both sides (and has no line) shows no shoulder: the
     band's centre ± t/2.  Measured on the 24-scene matrix: scenes 3, 4, 20, 23
     gauge RMSE 21.4, 8.0, 22.4, 10.6 mm with the band's centre ± t/2, 4.8,
-    1.1, 6.0, 8.1 mm with this.
+    1.0, 5.9, 9.0 mm with this.  The whole geometry is searched on a few
+    stations per call (``SHOULDER_SAMPLES``) and only the centre and width at
+    the others: a head keeps its width, line and blur along the rail.
 
     Returns
     -------
@@ -438,31 +441,46 @@ def _fit_shoulders(
     sg0 = np.clip(np.where(np.isfinite(sigma), sigma, 0.8), 0.3, 2.5)
     us, ps = u[::2], prof[:, ::2]  # every half pixel: the profile is blurred over more
     half_window = lim + 0.52 * 1.04 * t_px + 3.0
-    # Coarse, then fine around the best: centre, width, line, band's edges moved out, blur factor.
-    rows = np.arange(n)
+    # The whole geometry on a few stations spread along the rail (coarse, then fine around the best): centre,
+    # width, line, band's edges moved out, blur factor.  Then, as a rail's head keeps its width, line and blur,
+    # only the centre (and the width by a step) at every station.
+    pick = np.unique(np.linspace(0, n - 1, min(n, max(2, min(SHOULDER_SAMPLES, n // 12)))).astype(int))
+    rows = np.arange(pick.size)
+    mid_p, b1_p, b2_p, sg_p, ps_p = mid[pick], b1[pick], b2[pick], sg0[pick], ps[pick]
     steps = [np.arange(-0.2, 0.21, 0.05), np.arange(-2, 3) * 0.02 * t_px, np.zeros(1), np.arange(-2, 3) * 0.075, np.array([0.9, 1.0, 1.1])]
     fine: list[FloatArray] = [np.ravel(g)[None, :].astype(np.float64) for g in np.meshgrid(*steps, indexing="ij")]
-    state, best_lev, best_res = np.zeros((n, 5)), np.zeros((n, 5)), np.full(n, np.inf)
+    state, best_res = np.zeros((pick.size, 5)), np.full(pick.size, np.inf)
     # A head with a dark line along its shoulders and a wider one without are nearly the same profile: each
     # line width is searched on its own, coarse then fine around the best, and the better fit is kept.
     for line in LINES:
         coarse: list[FloatArray] = [np.ravel(g)[None, :] for g in np.meshgrid(
             np.arange(-lim, lim + 1e-9, 0.25), np.linspace(0.88, 1.04, 5) * t_px, [line], [-0.2, 0.0, 0.2, 0.45], [0.8, 1.0, 1.25],
             indexing="ij")]
-        cand = [np.broadcast_to(v, (n, v.shape[1])) for v in coarse]
-        res, lv = _head_band_fit(us, ps, mid, b1, b2, sg0, cand, half_window)
+        cand = [np.broadcast_to(v, (pick.size, v.shape[1])) for v in coarse]
+        res, _ = _head_band_fit(us, ps_p, mid_p, b1_p, b2_p, sg_p, cand, half_window)
         k = np.argmin(res, axis=1)
         best = np.stack([v[rows, k] for v in cand], axis=1)
         for _ in range(3):  # the width, the blur and the band's edges trade off: walk the fine grid to its best
             cand = [best[:, 0:1] + fine[0], np.clip(best[:, 1:2] + fine[1], 0.86 * t_px, 1.06 * t_px),
-                    np.broadcast_to(best[:, 2:3], (n, fine[0].shape[1])), best[:, 3:4] + fine[3],
+                    np.broadcast_to(best[:, 2:3], (pick.size, fine[0].shape[1])), best[:, 3:4] + fine[3],
                     np.clip(best[:, 4:5] * fine[4], 0.6, 1.8)]
-            res, lv = _head_band_fit(us, ps, mid, b1, b2, sg0, cand, half_window)
+            res, _ = _head_band_fit(us, ps_p, mid_p, b1_p, b2_p, sg_p, cand, half_window)
             k = np.argmin(res, axis=1)
             best = np.stack([v[rows, k] for v in cand], axis=1)
         # A line must earn its two extra parameters: a fifth less residual than the head without one.
         better = res[rows, k] < (best_res if line == 0 else LINE_GAIN * best_res)
-        state[better], best_lev[better], best_res[better] = best[better], lv[rows, k][better], res[rows, k][better]
+        state[better], best_res[better] = best[better], res[rows, k][better]
+    width, line_px, grow, blur = (float(np.median(state[:, j])) for j in (1, 2, 3, 4))
+    line_px = LINES[int(np.argmin([abs(line_px - v) for v in LINES]))]
+    allr = np.arange(n)
+    cs = np.arange(-lim, lim + 1e-9, 0.05)
+    grid = [np.ravel(g)[None, :] for g in np.meshgrid(cs, width + np.arange(-1, 2) * 0.02 * t_px, indexing="ij")]
+    full = [np.broadcast_to(grid[0], (n, grid[0].shape[1])), np.broadcast_to(grid[1], (n, grid[0].shape[1]))]
+    full += [np.full(full[0].shape, v) for v in (line_px, grow, blur)]
+    res, lv = _head_band_fit(us, ps, mid, b1, b2, sg0, full, half_window)
+    k = np.argmin(res, axis=1)
+    state = np.stack([v[allr, k] for v in full], axis=1)
+    best_lev = lv[allr, k]
     best_pos = np.stack([mid + state[:, 0] - 0.5 * state[:, 1], mid + state[:, 0] + 0.5 * state[:, 1]], axis=1)
     gl, gr, body, dline, _ = best_lev.T
     lined = state[:, 2] > 0

@@ -37,22 +37,20 @@ SCENES = scene_matrix(24, seed=0)
 # Scenes that miss a figure with the present detector (measured; strict: one that starts passing must leave this list).
 # What misses, as measured on the merged detector (found %, RMSE in GSD, gauge RMSE mm), or the step that lost the rails.
 MISSED = {
-    "scene-1": "gauge 4.6 mm at 0.89 cm (found 99.7 %, RMSE 0.48 GSD, gauge 4.6 mm)",
-    "scene-2": "found 97.0 % at 1.22 cm (found 97.0 %, RMSE 0.04 GSD, gauge 1.4 mm)",
-    "scene-3": "found 93.8 %; RMSE 1.15 GSD; gauge 21.4 mm at 0.65 cm (found 93.8 %, RMSE 1.15 GSD, gauge 21.4 mm): polished band narrower than the head, off its centre",
-    "scene-4": "gauge 8.5 mm at 0.73 cm (found 99.0 %, RMSE 0.33 GSD, gauge 8.5 mm): polished band narrower than the head, off its centre",
-    "scene-6": "gauge 7.9 mm at 2.51 cm (found 98.1 %, RMSE 0.21 GSD, gauge 7.9 mm)",
-    "scene-7": "found 97.4 % at 0.70 cm (found 97.4 %, RMSE 0.47 GSD, gauge 2.6 mm)",
-    "scene-8": "found 85.1 % at 1.81 cm (found 85.1 %, RMSE 0.07 GSD, gauge 2.6 mm): heads measured on the grey's top-hat",
-    "scene-9": "gauge 4.1 mm at 0.61 cm (found 99.7 %, RMSE 0.20 GSD, gauge 4.1 mm)",
-    "scene-10": "nothing at 2.78 cm: lost at pairing (8 pieces measured, none paired; 95.0 % found when the holes beside the heads were filled with the block's median colour)",
-    "scene-12": "found 95.7 % at 2.90 cm (found 95.7 %, RMSE 0.19 GSD, gauge 7.1 mm)",
-    "scene-13": "gauge 10.9 mm at 1.21 cm (found 98.4 %, RMSE 0.21 GSD, gauge 10.9 mm)",
-    "scene-16": "RMSE 0.51 GSD at 1.00 cm (found 99.8 %, RMSE 0.51 GSD, gauge 1.4 mm)",
-    "scene-18": "gauge 5.5 mm at 1.25 cm (found 98.1 %, RMSE 0.12 GSD, gauge 5.5 mm)",
+    "scene-1": "gauge 5.3 mm at 0.89 cm (found 99.7 %, RMSE 0.29 GSD, gauge 5.3 mm, bias -4.5)",
+    "scene-2": "found 97.0 % at 1.22 cm (found 97.0 %, RMSE 0.04 GSD, gauge 1.4 mm, bias -1.2)",
+    "scene-3": "found 88.5 %; gauge 4.8 mm at 0.65 cm (found 88.5 %, RMSE 0.11 GSD, gauge 4.8 mm, bias -4.8): polished band off the head's centre, foot visible",
+    "scene-4": "gauge 8.8 mm at 0.73 cm (found 99.0 %, RMSE 0.16 GSD, gauge 8.8 mm, bias -8.7): polished band narrower than the head, off its centre",
+    "scene-7": "found 97.4 %; RMSE 1.44 GSD; gauge 10.3 mm at 0.70 cm (found 97.4 %, RMSE 1.44 GSD, gauge 10.3 mm, bias +7.0)",
+    "scene-8": "found 85.7 %; gauge 6.8 mm at 1.81 cm (found 85.7 %, RMSE 0.14 GSD, gauge 6.8 mm, bias -3.0)",
+    "scene-9": "gauge 4.1 mm at 0.61 cm (found 99.7 %, RMSE 0.20 GSD, gauge 4.1 mm, bias +4.1)",
+    "scene-10": "nothing at 2.78 cm: lost at pairing (8 pieces measured, none paired; 95.0 % found with the block's median fill of the holes beside the heads)",
+    "scene-12": "found 95.7 % at 2.90 cm (found 95.7 %, RMSE 0.19 GSD, gauge 5.6 mm, bias -4.5)",
+    "scene-13": "RMSE 1.52 GSD; gauge 18.6 mm at 1.21 cm (found 98.4 %, RMSE 1.52 GSD, gauge 18.6 mm, bias -18.2)",
+    "scene-18": "gauge 5.7 mm at 1.25 cm (found 98.1 %, RMSE 0.12 GSD, gauge 5.7 mm, bias +5.7)",
     "scene-19": "nothing at 2.59 cm: lost at the bootstrap (no heads paired on the grey)",
-    "scene-20": "RMSE 0.99 GSD; gauge 22.8 mm at 0.88 cm (found 99.5 %, RMSE 0.99 GSD, gauge 22.8 mm): polished band narrower than the head, off its centre",
-    "scene-23": "RMSE 0.86 GSD; gauge 10.6 mm at 0.98 cm (found 100.0 %, RMSE 0.86 GSD, gauge 10.6 mm): polished band narrower than the head, off its centre",
+    "scene-20": "found 96.8 %; RMSE 1.02 GSD; gauge 8.1 mm at 0.88 cm (found 96.8 %, RMSE 1.02 GSD, gauge 8.1 mm, bias -7.8): polished band at the gauge-side edge, filled no-data beside it",
+    "scene-23": "gauge 9.0 mm at 0.98 cm (found 100.0 %, RMSE 0.36 GSD, gauge 9.0 mm, bias -8.9): polished band off the head's centre, head top as bright as the ground beside it",
 }
 
 

@@ -112,7 +112,6 @@ def check_ego_track(built: BuiltView, out: Path) -> str:
 
 # Measured with the i14-detect detector: viaduct at 118 deg passes; these do not yet (what they miss, in the reason).
 STILL_MISSED = {
-    ("egopath", 0.0): "a gauge value 27.8 mm off 1435 (tolerance 25.1 mm); every metre now has one (the right rail's stations fill where the left rail's drop out)",
     ("egopath", 33.0): "the right ego rail found over 6.29 of the 7 m counted (needs 6.65; the merged edge model drops stations there)",
     ("viaduct", 0.0): "the left ego rail is not paired (rusty rails on light concrete, pieces shorter than detect.min_track_m)",
 }

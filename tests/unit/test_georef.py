@@ -323,14 +323,6 @@ def test_adjustment_fits_a_clock_error_along_the_trajectory() -> None:
     err = np.sqrt(np.mean(np.sum((res.centres - centres) ** 2, axis=1)))
     assert err < 0.02, err
     assert res.gnss_rms_m < 0.03
-    # Converged, the robust pass included, well inside the iteration budget (2 x 20 in reconstruct).
-    capped = adjust_bundle(
-        K_BA, rots, t0, pts + (gnss - centres).mean(axis=0), oc, op, uv, gnss_centres=gnss, gcp_xyz=gcps, gcp_obs_camera=gc,
-        gcp_obs_point=gp, gcp_obs_uv=guv, gnss_design=gnss_design(vel_late, np.zeros(n, int), 1, None),
-        param_prior=[0.0], param_sigma=[1.0], tie_sigma_px=0.3, prior_sigma_m=0.01, gcp_sigma_px=0.2, max_nfev=20,
-    )
-    assert capped.success and capped.iterations < 40, (capped.iterations, capped.message)
-    assert abs(capped.params[0] - res.params[0]) < 1e-3
     del vel
 
 

@@ -55,10 +55,9 @@ class AdjustmentResult:
     points
         ``(M, 3)`` adjusted tie points.
     success
-        Whether the adjustment converged (the plain pass's solver, and the
-        robust pass's reweighting settled within its rounds).
+        Whether the solver reported convergence.
     iterations
-        Function evaluations used (all passes).
+        Function evaluations used (both passes).
     tie_rms_px, gnss_rms_m, gcp_rms_px
         RMS of each residual group after the adjustment (NaN when a group is empty);
         ``*_before`` the same before it.
@@ -131,34 +130,6 @@ def _rms(v: Array) -> float:
     return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else float("nan")
 
 
-def _loss_rho(z: Array, loss: str) -> tuple[Array, Array]:
-    """SciPy's robust loss ``rho(z)`` of squared scaled residuals ``z`` and its derivative."""
-    if loss == "linear":
-        return z, np.ones_like(z)
-    if loss == "huber":
-        small = z <= 1.0
-        sq = np.sqrt(np.where(small, 1.0, z))
-        return np.where(small, z, 2.0 * sq - 1.0), np.where(small, 1.0, 1.0 / sq)
-    if loss == "soft_l1":
-        t = 1.0 + z
-        return 2.0 * (np.sqrt(t) - 1.0), 1.0 / np.sqrt(t)
-    if loss == "cauchy":
-        return np.log1p(z), 1.0 / (1.0 + z)
-    if loss == "arctan":
-        return np.arctan(z), 1.0 / (1.0 + z * z)
-    raise ValueError(f"unknown loss {loss!r} (linear, huber, soft_l1, cauchy or arctan)")
-
-
-def _irls_weights(res: Array, loss: str, scale: float) -> Array:
-    """Weights of a reweighted solve: the loss's ``rho'`` at each residual's ``(r / scale)^2``."""
-    return _loss_rho((res / scale) ** 2, loss)[1]
-
-
-def _robust_cost(res: Array, loss: str, scale: float) -> float:
-    """The robust cost as SciPy's ``least_squares`` defines it: ``0.5 scale^2 sum rho((r / scale)^2)``."""
-    return float(0.5 * scale * scale * _loss_rho((res / scale) ** 2, loss)[0].sum())
-
-
 def adjust_bundle(
     intrinsics: ArrayLike,
     rotations: ArrayLike,
@@ -183,8 +154,6 @@ def adjust_bundle(
     loss: str = "huber",
     loss_scale: float = 2.0,
     max_nfev: int = 50,
-    ftol: float = 1e-6,
-    irls_rounds: int = 10,
 ) -> AdjustmentResult:
     """Adjust camera poses and tie points under tie, GNSS and GCP residuals.
 
@@ -224,14 +193,7 @@ def adjust_bundle(
         SciPy robust loss and its scale in sigma units (applied to every
         whitened residual: mismatched tie points and GNSS outliers both lose weight).
     max_nfev
-        Most solver iterations of the plain pass, and of each reweighted solve
-        of the robust pass (which has twice this in all).
-    ftol
-        Convergence: the cost changes by less than this fraction.  The cost is
-        half the chi-square of the whitened residuals, so 1e-6 of it is far
-        below what moves any unknown by a noticeable part of its sigma.
-    irls_rounds
-        Most reweighting rounds of the robust pass.
+        Most solver iterations.
 
     Returns
     -------
@@ -404,49 +366,21 @@ def adjust_bundle(
     before = stats(x0)
     # Plain least squares first: started far from the GCPs (tens of sigma), a
     # robust loss gives their residuals almost no curvature and the solver
-    # stalls.  x_scale="jac": the unknowns are radians, metres and seconds (the
-    # clock's column is speed / sigma, hundreds of times a point's); unscaled,
-    # the trust region crawls along the clock (100 iterations, unconverged, on a
-    # constant-speed campaign; 4-11 scaled).
-    opts: dict[str, Any] = dict(method="trf", tr_solver="lsmr", x_scale="jac", xtol=1e-10, ftol=ftol)
-    sol = least_squares(fun, x0, jac=jac, max_nfev=max_nfev, **opts)
-    nfev, converged, x = int(sol.nfev), bool(sol.success), sol.x
+    # stalls.  The robust pass then starts from that solution, where only true
+    # outliers (mismatched tie points, GNSS jumps) have large residuals.
+    sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", max_nfev=max_nfev, xtol=1e-10, ftol=1e-8)
+    nfev = int(sol.nfev)
     if loss != "linear":
-        # The robust pass as iteratively reweighted least squares (the same M-estimate):
-        # weights from the loss at the current residuals, a weighted plain solve
-        # (near-linear, a few iterations), again until the robust cost settles.
-        # SciPy's own robust TRF crept here (cost -0.025 of 8000 per iteration,
-        # 100 iterations unconverged).
-        cost = _robust_cost(fun(x), loss, loss_scale)
-        converged = False
-        budget = 2 * max_nfev  # the whole robust pass: at most twice one solve's
-        for _ in range(irls_rounds):
-            if budget <= 0:
-                break
-            sw = np.sqrt(_irls_weights(fun(x), loss, loss_scale))
-
-            def wfun(x: Array, sw: Array = sw) -> Array:
-                return sw * fun(x)
-
-            def wjac(x: Array, sw: Array = sw) -> sparse.csr_matrix:
-                return sparse.csr_matrix(sparse.diags(sw) @ jac(x))
-
-            sol = least_squares(wfun, x, jac=wjac, max_nfev=min(max_nfev, budget), **opts)
-            nfev += int(sol.nfev)
-            budget -= int(sol.nfev)
-            new_cost = _robust_cost(fun(sol.x), loss, loss_scale)
-            if new_cost <= cost:
-                x = sol.x
-            settled = cost - new_cost <= ftol * max(cost, 1e-12)
-            cost = min(cost, new_cost)
-            if settled:
-                converged = bool(sol.success)
-                break
-    after = stats(x)
-    rv, cen, xyz = unpack(x)
+        sol = least_squares(
+            fun, sol.x, jac=jac, method="trf", tr_solver="lsmr", loss=loss, f_scale=loss_scale,
+            max_nfev=max_nfev, xtol=1e-10, ftol=1e-8,
+        )
+        nfev += int(sol.nfev)
+    after = stats(sol.x)
+    rv, cen, xyz = unpack(sol.x)
     return AdjustmentResult(
-        rotations=rotations_of(rv), centres=cen.copy(), points=xyz.copy(), success=converged,
+        rotations=rotations_of(rv), centres=cen.copy(), points=xyz.copy(), success=bool(sol.success),
         iterations=nfev, tie_rms_px=after[0], gnss_rms_m=after[1], gcp_rms_px=after[2],
         tie_rms_px_before=before[0], gnss_rms_m_before=before[1], gcp_rms_px_before=before[2], message=str(sol.message),
-        params=x[n_x:].copy(),
+        params=sol.x[n_x:].copy(),
     )

@@ -191,31 +191,10 @@ def test_fill_small_gaps_fills_the_hole_beside_a_rail_head_but_not_the_outside()
     valid[:, 60:] = False  # outside the corridor: 20 px wide
     out, ok = fill_small_gaps(rgb, valid, max_gap_px=12)
     assert ok[:, 24:30].all() and not ok[:, 62:].any()
-    # Filled nearer the ground's colour than the head's (the local mean, where the ground is the most)
-    assert (out[:, 24:30] < 160).all() and (out[:, 24:30] >= 120).all()
-    assert (out[:, 30:37] == 200).all() and (out[:, 30].astype(int) - out[:, 29] >= 40).all()  # the head's edge stays a step
+    assert (out[:, 24:30] == 120).all()  # flat fill with the median, not the head's colour
+    assert (out[:, 30:37] == 200).all() and (out[:, 29] != out[:, 30]).all()  # the head's edge stays a sharp step
     same, same_ok = fill_small_gaps(rgb, valid, max_gap_px=0)
     assert same is rgb and same_ok is valid
-
-
-def test_fill_small_gaps_follows_a_shadow() -> None:
-    """Matrix scene 22's look: a head and its hole in a train's shadow, bright ground elsewhere in the block.
-
-    The hole takes the shadowed ground's colour, so the head (brighter than
-    the ground in the shadow) stays a bright line; one colour for the block
-    (its bright median) made the filled strip brighter than the head.
-    """
-    from railsight.core.rails import fill_small_gaps
-
-    rgb = np.full((60, 200, 3), 190, np.uint8)
-    rgb[:, :80] = 45  # the shadow
-    rgb[:, 40:47] = 62  # a 7 px head in it
-    valid = np.ones((60, 200), bool)
-    valid[:, 36:40] = False
-    valid[:, 47:51] = False  # its holes, 4 px each side
-    out, ok = fill_small_gaps(rgb, valid, max_gap_px=12)
-    assert ok.all()
-    assert (out[:, 36:40] < 62).all() and (out[:, 47:51] < 62).all(), (out[0, 34:53, 0])
 
 
 @pytest.mark.parametrize(

@@ -608,15 +608,13 @@ def track_grey(
 
 # --------------------------------------------------------------------------- edges and lines
 def fill_small_gaps(rgb: U8, valid: NDArray[np.bool_], max_gap_px: int) -> tuple[U8, NDArray[np.bool_]]:
-    """Fill no-data gaps narrower than ``max_gap_px`` with the mean colour of the data around each.
+    """Fill no-data gaps narrower than ``max_gap_px`` with the median colour of the valid pixels.
 
     A true orthophoto has a thin hole beside each rail head, where the rail
     hides the ground from every camera; without filling, the head's edge
-    there borders no-data and is discarded as a data edge.  A fill by the
-    local mean (of the head and the ground beside the gap) keeps the head's
-    edge a step where it is (an inpainting would smear the head into the gap
-    and move the edge outward) and follows the light: one colour for the
-    whole block is a bright strip in a shadow and a dark one on snow.
+    there borders no-data and is discarded as a data edge.  A flat fill keeps
+    the head's edge a sharp step where it is (an inpainting would smear the
+    head into the gap and move the edge outward).
 
     Parameters
     ----------
@@ -640,15 +638,7 @@ def fill_small_gaps(rgb: U8, valid: NDArray[np.bool_], max_gap_px: int) -> tuple
     if not gaps.any():
         return rgb, valid
     out = rgb.copy()
-    # The local mean of the data around each gap (within one gap width of it), not one colour for the
-    # whole block: in a train's shadow (matrix scene 22) or beside snow (scene 13) the block's median is
-    # far brighter than the ground beside the hole, and the filled strips became bright lines either
-    # side of the head, which then showed as a dark line between them.
-    r = (2 * max_gap_px + 1,) * 2
-    w = cv2.boxFilter(valid.astype(np.float32), -1, r, normalize=False)
-    local = cv2.boxFilter(rgb.astype(np.float32) * valid[..., None], -1, r, normalize=False) / np.maximum(w, 1.0)[..., None]
-    fill = np.where((w > 0)[..., None], local, np.median(rgb[valid], axis=0)[None, None, :])
-    out[gaps] = np.clip(fill[gaps] + 0.5, 0, 255).astype(np.uint8)
+    out[gaps] = np.median(rgb[valid], axis=0).astype(np.uint8)
     return out, valid | gaps
 
 

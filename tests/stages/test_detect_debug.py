@@ -20,13 +20,14 @@ import numpy as np
 import pytest
 
 from railsight.config import DetectSettings, Settings
+from railsight.core.rails import downsample_ortho
 from railsight.errors import InputError
 from railsight.io.detect_panel import TILE_PX, TITLE_PX, _debug_window, debug_panel, panel_steps
 from railsight.io.geotiff import OrthoReader, write_geotiff
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.ortho import OrthoSpec, render_ortho
 from railsight.sim.world import World, WorldSpec
-from railsight.stages.detect import _chain_images, _downsample, detect_file, detect_rails, track_params
+from railsight.stages.detect import _chain_images, detect_file, detect_rails, track_params
 
 CRS = "EPSG:32636"
 COLUMNS = 6
@@ -105,7 +106,7 @@ def test_panel_window_runs_the_stages_chain(ortho: Path) -> None:
 
         full, ok = reader.read(win.origin[0], win.origin[1], win.rgb_full.shape[1], win.rgb_full.shape[0])
         full, ok = rc.fill_small_gaps(full, ok, int(round(st.fill_gap_m / reader.info.gsd_m)))
-        rgb, valid = _downsample(full, ok, factor)
+        rgb, valid = downsample_ortho(full, ok, factor)
     gsd = reader.info.gsd_m * factor
     assert np.array_equal(rgb, win.rgb) and np.array_equal(valid, win.valid)
     axes = [None] + ([res.classifier.head_axis] if res.classifier.head_axis is not None else [])

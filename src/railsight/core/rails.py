@@ -1098,3 +1098,27 @@ def all_window_segments(
                 polarity=polarity, stats=stats, trace=trace,
             )
     return out
+
+
+def downsample_ortho(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """The ortho at the chain's resolution: area average, valid where all of a cell is.
+
+    Parameters
+    ----------
+    rgb, valid
+        ``(H, W, 3)`` colours and ``(H, W)`` valid mask.
+    factor
+        Integer reduction (1: unchanged).
+
+    Returns
+    -------
+    tuple
+        The reduced colours and mask.
+    """
+    if factor == 1:
+        return rgb, valid
+    h, w = valid.shape
+    size = (max(1, w // factor), max(1, h // factor))
+    small = np.asarray(cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    ok = cv2.resize(valid[: size[1] * factor, : size[0] * factor].astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA)
+    return small, ok == 255

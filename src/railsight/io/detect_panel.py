@@ -190,17 +190,6 @@ def _debug_centre(reader: OrthoReader, res: _Detection) -> NDArray[np.float64]:
     return np.array([t.a * col + t.b * row + t.c, t.d * col + t.e * row + t.f])
 
 
-def _downsample(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    """The ortho at the chain's resolution, as the stage resamples it (area average; valid where all of a cell is)."""
-    if factor == 1:
-        return rgb, valid
-    h, w = valid.shape
-    size = (max(1, w // factor), max(1, h // factor))
-    small = np.asarray(cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    ok = cv2.resize(valid[: size[1] * factor, : size[0] * factor].astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA)
-    return small, ok == 255
-
-
 def _classified(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], model: _Model, gsd: float, st: DetectSettings) -> NDArray[np.uint8]:
     """Track probability (0..255), as the stage classifies a block."""
     return rc.classify(model.classifier, rc.pixel_features(rgb, gsd, st.rail_head_width_m), valid)
@@ -240,7 +229,7 @@ def _debug_window(
     rgb_full, valid_full = reader.read(c0, r0, side, side)
     gap = int(round(st.fill_gap_m / info.gsd_m)) if info.gsd_m > 0 else 0
     rgb_full, valid_full = rc.fill_small_gaps(rgb_full, valid_full, gap)
-    rgb, valid = _downsample(rgb_full, valid_full, factor)
+    rgb, valid = rc.downsample_ortho(rgb_full, valid_full, factor)
     labels, _, _ = rc.bootstrap_labels(rgb, valid, gsd, params.bootstrap) if valid.any() else (np.full(valid.shape, -1, np.int8), 0, 0)
     model: _Model | None = res.classifier
     runs: list[_Run] = []

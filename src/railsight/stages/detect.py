@@ -179,16 +179,6 @@ def _read_block(reader: OrthoReader, core: tuple[int, int, int, int], halo: int,
     return _Block(c, r, w, h, halo, rgb, valid, t @ Affine.translation(c - halo, r - halo))
 
 
-def _downsample(rgb: NDArray[np.uint8], valid: NDArray[np.bool_], factor: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    if factor == 1:
-        return rgb, valid
-    h, w = valid.shape
-    size = (max(1, w // factor), max(1, h // factor))
-    small = np.asarray(cv2.resize(rgb[: size[1] * factor, : size[0] * factor], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    ok = cv2.resize(valid[: size[1] * factor, : size[0] * factor].astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA)
-    return small, ok == 255
-
-
 @dataclass
 class _BlockStats:
     """What the chain kept in one block (summed over blocks into ``detect.json``)."""
@@ -312,7 +302,7 @@ def _train(
             continue
         if cache is not None:
             cache[core] = blk
-        rgb, valid = _downsample(blk.rgb, blk.valid, factor)
+        rgb, valid = rc.downsample_ortho(blk.rgb, blk.valid, factor)
         scanned += 1
         if training is not None:
             from rasterio.transform import Affine
@@ -406,7 +396,7 @@ def _block_pieces(
     stats: _BlockStats | None = None,
 ) -> list[tc.RailPiece]:
     """Rail pieces (world coordinates) whose stations lie in the block's core."""
-    rgb, valid = _downsample(blk.rgb, blk.valid, factor)
+    rgb, valid = rc.downsample_ortho(blk.rgb, blk.valid, factor)
     if not valid.any():
         return []
     gsd = gsd_full * factor

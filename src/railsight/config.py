@@ -274,6 +274,9 @@ class ReconstructSettings(_Section):
     posed_max_range_m: float = Field(
         40.0, gt=0, description="posed: tracks farther than this from the cameras that see them are not triangulated (m)"
     )
+    gcp_max_rmse_m: float = Field(
+        0.25, gt=0, description="the final model missing its GCPs (along the driven track) by more than this RMS is an error, not a warning (m)"
+    )
 
 
 class ChunksSettings(_Section):

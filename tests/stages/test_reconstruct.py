@@ -184,6 +184,34 @@ def test_gcps_metres_from_the_gnss_stop_the_run_with_an_error(reconstructed: tup
     assert (copy.root / "reconstruction/summary.json").read_bytes() == before  # the earlier result stays, nothing half-written
 
 
+def test_gcps_the_clock_could_not_be_fitted_to_stop_the_run_with_an_error(reconstructed: tuple[Project, Path], tmp_path: Path) -> None:
+    """GCPs 1.2 m along the track from where the GNSS puts them, and too few to fit the clock (as 2 GCPs on 60 m are).
+
+    The GCP adjustment then ends between the two: the final model misses its
+    own GCPs by decimetres, and that must be an error, not a finished run
+    (issue 15: 2 GCPs, a heading-rate sync 0.17 s off at 30 km/h gave check
+    points 1.48 m off and every stage ``done``).
+    """
+    project, _ = reconstructed
+    settings = project.settings()
+    with Path(settings.inputs.gcps).open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    xy = np.array([[float(r["e"]), float(r["n"])] for r in rows])
+    along = (xy[-1] - xy[0]) / np.linalg.norm(xy[-1] - xy[0])  # targets alternate left/right along the straight
+    de, dn = 1.2 * along
+    moved = _survey(tmp_path / "along.csv", [(r["id"], float(r["e"]) + de, float(r["n"]) + dn, float(r["h"]), r["kind"]) for r in rows])
+    update = {
+        "inputs": settings.inputs.model_copy(update={"gcps": str(moved)}),
+        "reconstruct": settings.reconstruct.model_copy(update={"gnss_shift_min_gcps": 50}),  # as if too few GCPs lay along the track
+    }
+    copy = _copy_project(project, tmp_path / "along", settings.model_copy(update=update))
+    before = (copy.root / "reconstruction/summary.json").read_bytes()
+    with pytest.raises(ProcessingError, match=r"misses its own GCPs by [0-9.]+ m RMS .*was not fitted to them") as info:
+        run_stage(stage_by_name("reconstruct"), copy, copy.settings(), force=True)
+    assert "ingest.clock_offset_s" in info.value.hint
+    assert (copy.root / "reconstruction/summary.json").read_bytes() == before
+
+
 def test_the_clock_account_is_written(reconstructed: tuple[Project, Path]) -> None:
     project, campaign = reconstructed
     summary = json.loads((project.root / "reconstruction/summary.json").read_text())

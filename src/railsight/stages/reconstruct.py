@@ -1412,7 +1412,34 @@ def _ground_control(
     control.report["seconds"] = round(time.time() - t0, 3)
     if control.corrections is not None and timing is not None:
         _check_agreement(control.corrections, timing, cfg)
+    _check_gcp_fit(control.gcp_rmse, inside_gcps, control.corrections is not None, timing, cfg)
     return control
+
+
+def _check_gcp_fit(gcp_rmse_m: float, inside_gcps: int, clock_fitted: bool, timing: _Timing | None, cfg: ReconstructSettings) -> None:
+    """Stop when the final model misses its own GCPs by decimetres: such a result must never look finished.
+
+    The GCPs are fixed in the adjustment, so a well-tied model meets them to a
+    few centimetres (0.01-0.06 m on the simulated campaigns); what pulls it away
+    is a GNSS that disagrees with them, most often a clock the GCPs were too few
+    to fit (a 60 m curve at 30 km/h, 2 GCPs, a heading-rate sync 0.17 s off:
+    GCPs 0.68 m, check points 1.48 m).
+    """
+    if not gcp_rmse_m > cfg.gcp_max_rmse_m:  # NaN (no GCP re-triangulated) passes: nothing to judge
+        return
+    if timing is not None and not clock_fitted:
+        v = int(np.argmax(timing.prior_sigma_s))
+        why = (
+            f"the clock offset ({timing.prior_source[v]}, +/-{timing.prior_sigma_s[v]:.2f} s) was not fitted to them "
+            f"({inside_gcps} GCP(s) along the driven track; reconstruct.gnss_shift_min_gcps={cfg.gnss_shift_min_gcps} needed)"
+        )
+    else:
+        why = "the GNSS positions disagree with them"
+    raise ProcessingError(
+        f"the final model misses its own GCPs by {gcp_rmse_m:.2f} m RMS (reconstruct.gcp_max_rmse_m {cfg.gcp_max_rmse_m:g} m): {why}",
+        hint="set ingest.clock_offset_s and ingest.clock_offset_sigma_s from a known sync, survey more GCPs along the track, "
+        "or check the survey's CRS and GCP ids",
+    )
 
 
 def _write_models(tmp: Path, models: list[Any], kfs: _KeyFrames, crs: str) -> None:

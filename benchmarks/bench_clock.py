@@ -33,7 +33,9 @@ sigmas (honest: within about 2); then the worst of those too.  Measured
 (``--curve --speeds 30 --seeds 1``, a target every 10 m): sync -0.181 s
 (0.36 sigma), clock after reconstruct +0.30 ms, check points 0.0110 m, the
 GCP adjustment converged in 25 evaluations.  With the preset's 25 m spacing
-(2 GCPs, no clock fit) the check points are 1.54 m.
+(2 GCPs, no clock fit) the check points were 1.48 m with every stage done;
+reconstruct now stops there ("the final model misses its own GCPs by 0.68 m
+RMS ... the clock offset (heading_rate, +/-0.50 s) was not fitted to them").
 """
 
 from __future__ import annotations

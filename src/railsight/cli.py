@@ -70,7 +70,7 @@ def _root(
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the campaign into (must not exist, or use --overwrite).")],
-    preset: Annotated[str, typer.Option(help="Scenario: demo, paper-10kph, paper-30kph, test-small, test-curve, two-track.")] = "demo",
+    preset: Annotated[str, typer.Option(help="Scenario: demo, paper-10kph, paper-30kph, test-small, test-curve, two-track, geometry.")] = "demo",
     speed_kph: Annotated[float | None, typer.Option("--speed-kph", help="Train speed in km/h (paper: 10, 20, 30, 40).")] = None,
     length_m: Annotated[float | None, typer.Option("--length-m", help="Length of the simulated corridor in metres.")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed; the same seed gives the same campaign.")] = None,
@@ -81,12 +81,15 @@ def simulate(
     second_track: Annotated[bool | None, typer.Option("--second-track/--single-track", help="Add a second track 4.5 m beside the first.")] = None,
     gauge_defect: Annotated[bool | None, typer.Option("--gauge-defect/--no-gauge-defect", help="Add a +20 mm gauge widening over 8 m.")] = None,
     gcp_spacing_m: Annotated[float | None, typer.Option("--gcp-spacing-m", help="Distance between ground control targets along the line.")] = None,
+    cant_mm: Annotated[float | None, typer.Option("--cant-mm", help="Design cant on the curve in mm (outer rail high, ramped along the transitions; 0 to 200).")] = None,
+    track_shift: Annotated[list[str] | None, typer.Option("--track-shift", help="Shift the track over a stretch: FROM_M:TO_M:LATERAL_MM[:VERTICAL_MM] (chainages in m, + left / + up, 2 m ramps inside the stretch); repeatable.")] = None,
     randomize: Annotated[int | None, typer.Option("--randomize", help="Draw the set-up (lens, mounting, lever arm, speed profile, GNSS, clock, targets) from this seed, on the preset's corridor; truth/campaign.json says what was drawn.")] = None,
     overwrite: Annotated[bool, overwrite_option("Replace OUT_DIR if it exists.")] = False,
 ) -> None:
     """Write a synthetic field campaign (video, GNSS, chessboards, GCPs, survey) with its exact truth."""
-    from railsight.sim.presets import campaign_spec, draw_campaign
+    from railsight.sim.presets import campaign_spec, draw_campaign, parse_track_shift
 
+    shifts = tuple(parse_track_shift(x) for x in track_shift) if track_shift else None
     spec = campaign_spec(
         preset,
         speed_kph=speed_kph,
@@ -99,6 +102,8 @@ def simulate(
         second_track=second_track,
         gauge_defect=gauge_defect,
         gcp_spacing_m=gcp_spacing_m,
+        cant_mm=cant_mm,
+        track_shifts=shifts,
     )
     if randomize is not None:
         spec = draw_campaign(randomize, base=spec)

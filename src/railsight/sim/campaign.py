@@ -36,7 +36,7 @@ from railsight.sim.motion import Motion, MotionSpec
 from railsight.sim.presets import CampaignSpec
 from railsight.sim.render import RenderSettings, render_sequence
 from railsight.sim.survey import simulate_gcp_survey, simulate_rail_survey
-from railsight.sim.world import GaugeDefect, World, WorldSpec
+from railsight.sim.world import GEOMETRY_COLUMNS, GaugeDefect, World, WorldSpec, as_faults, as_shifts
 
 #: Chainage of the camera when the video starts; the world extends behind it.
 START_CHAINAGE_M = 10.0
@@ -116,6 +116,10 @@ def world_spec_for(spec: CampaignSpec) -> WorldSpec:
         target_size_m=spec.target_size_m,
         target_dictionary=spec.target_dictionary,
         seed=spec.seed,
+        cant_mm=spec.cant_mm,
+        # A spec read back from world.json carries these as dicts.
+        geometry_faults=as_faults(spec.geometry_faults),
+        track_shifts=as_shifts(spec.track_shifts),
     )
 
 
@@ -384,6 +388,7 @@ def _write_truth(
         chainage, gauge_mm = world.gauge_profile(track)
         gauge_rows += [[track, f"{c:.3f}", f"{g:.2f}"] for c, g in zip(chainage, gauge_mm, strict=True)]
     write_text_atomic(truth / "gauge.csv", csv_text(["track_id", "chainage_m", "gauge_mm"], gauge_rows))
+    write_text_atomic(truth / "geometry.csv", csv_text(list(GEOMETRY_COLUMNS), world.geometry_rows(0.25)))
     pose_rows = []
     for i in range(len(trajectory)):
         c = trajectory.center[i]
@@ -421,6 +426,13 @@ def _write_truth(
         "clock_note": "gnss_time = video_time + clock_offset_s; the MP4 creation_time is "
         "floor(video_start_utc + camera_clock_error_s), or absent",
         "world": _jsonable(asdict(world.spec)),
+        # The planted track geometry, also in "world" (the spec): each fault's peak and each shift's stretch.
+        "geometry": {
+            "cant_mm": world.spec.cant_mm,
+            "faults": [asdict(f) | {"peak_chainage_m": f.peak_chainage_m} for f in world.spec.geometry_faults],
+            "track_shifts": [asdict(sh) for sh in world.spec.track_shifts],
+            "note": "chainages along track 0's alignment; geometry.csv has the values every 0.25 m",
+        },
         "motion": _jsonable(asdict(motion.spec)),
         "targets": [
             {"id": int(i), "e": float(c[0]), "n": float(c[1]), "h": float(c[2])}

@@ -135,8 +135,8 @@ def _check(world: World, spec: OrthoSpec) -> None:
 
 def _lateral_extent(world: World, spec: OrthoSpec) -> tuple[float, float]:
     offs = list(world.track_offsets)
-    lo = min(offs) - world.rail_offset_nominal - 0.05
-    hi = max(offs) + world.rail_offset_nominal + 0.05
+    lo = min(offs) - world.rail_offset_nominal - 0.05 - world.max_lateral_shift()
+    hi = max(offs) + world.rail_offset_nominal + 0.05 + world.max_lateral_shift()
     if world.spec.cable_trough_d_m is not None:
         half = 0.5 * world.spec.cable_trough_width_m
         lo = min(lo, world.spec.cable_trough_d_m - half)
@@ -332,7 +332,7 @@ def ortho_truth(world: World, spec: OrthoSpec, step_m: float = 0.1) -> OrthoTrut
         for k in tracks
         for side in ("left", "right")
     }
-    centre = {k: al.offset_points(s, world.track_offsets[k])[:, :2] for k in tracks}
+    centre = {k: al.offset_points(s, world.centre_offset(k, s))[:, :2] for k in tracks}
     gauge = {
         k: 1000.0 * (world.running_edge_offset(k, "left", s) - world.running_edge_offset(k, "right", s)) for k in tracks
     }

@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any, Literal, TypeVar
 
 from railsight.errors import ParameterError
+from railsight.sim.world import GeometryFault, TrackShift
 
 GnssNoise = Literal["rtk", "float", "standalone"]
 SpeedProfile = Literal["cruise", "accelerate", "stop"]
@@ -85,6 +86,15 @@ class CampaignSpec:
         stores it) or ``absent``.
     target_dictionary, target_size_m
         ArUco dictionary (OpenCV name) and printed side of the GCP targets.
+    cant_mm
+        Design cant on the curve (outer rail high), ramped along the
+        transitions (:class:`railsight.sim.world.WorldSpec`).
+    geometry_faults
+        Twist / alignment / level faults, at absolute chainages of the world
+        (the run starts at ``START_CHAINAGE_M`` = 10 m).
+    track_shifts
+        Shifts of the track over stretches (absolute chainages), for a second
+        campaign of the same corridor with a known change.
     """
 
     preset: str = "demo"
@@ -118,6 +128,9 @@ class CampaignSpec:
     creation_time: CreationTime = "off"
     target_dictionary: str = "DICT_4X4_50"
     target_size_m: float = 0.6
+    cant_mm: float = 0.0
+    geometry_faults: tuple[GeometryFault, ...] = ()
+    track_shifts: tuple[TrackShift, ...] = ()
 
     @property
     def speed_mps(self) -> float:
@@ -157,6 +170,20 @@ PRESETS: dict[str, CampaignSpec] = {
     ),
     "test-curve": CampaignSpec(preset="test-curve", length_m=60.0, speed_kph=30.0, radius_m=300.0, image_scale=0.5),
     "two-track": CampaignSpec(preset="two-track", length_m=120.0, second_track=True),
+    # Track geometry through the chain (issue 18), kept small: 150 m at 10 km/h, half-size
+    # frames at 10 fps.  Straight (10-32.5 m), clothoid (to 60.5 m), R 300 m arc with
+    # 100 mm cant (to 113 m), clothoid (to 141 m), straight; a 15 mm dip on the first
+    # straight, a 15 mm twist (left rail) on the arc, a 20 mm alignment fault on the last
+    # straight; no gauge defect, so lateral_*_mm in geometry.csv is the alignment fault alone.
+    "geometry": CampaignSpec(
+        preset="geometry", length_m=150.0, speed_kph=10.0, radius_m=300.0, image_scale=0.5, fps=10.0,
+        gauge_defect=False, cant_mm=100.0,
+        geometry_faults=(
+            GeometryFault("level", chainage_m=16.0, length_m=8.0, amplitude_mm=-15.0),
+            GeometryFault("twist", chainage_m=84.0, length_m=6.0, amplitude_mm=15.0, rail="left"),
+            GeometryFault("alignment", chainage_m=144.0, length_m=10.0, amplitude_mm=20.0),
+        ),
+    ),
 }
 
 
@@ -238,6 +265,17 @@ def validate_spec(spec: CampaignSpec) -> CampaignSpec:
         "target_dictionary",
         f"{spec.target_dictionary!r} is not an OpenCV ArUco dictionary (e.g. DICT_4X4_50)",
     )
+    _check(0 <= spec.cant_mm <= 200, "--cant-mm", f"must be between 0 and 200 mm (got {spec.cant_mm:g})")
+    for sh in spec.track_shifts:
+        sh = sh if isinstance(sh, TrackShift) else TrackShift(**sh)
+        where = f"{sh.from_m:g}:{sh.to_m:g}:{sh.lateral_mm:g}:{sh.vertical_mm:g}"
+        _check(
+            sh.to_m - sh.from_m >= max(2 * sh.ramp_m, 1e-6),
+            "--track-shift",
+            f"{where}: TO_M must lie at least {2 * sh.ramp_m:g} m (its two {sh.ramp_m:g} m ramps) beyond FROM_M",
+        )
+        _check(abs(sh.lateral_mm) <= 200, "--track-shift", f"{where}: |LATERAL_MM| must be <= 200")
+        _check(abs(sh.vertical_mm) <= 100, "--track-shift", f"{where}: |VERTICAL_MM| must be <= 100")
     _check(0.1 <= spec.target_size_m <= 2.0, "target_size_m", f"must be between 0.1 and 2 m (got {spec.target_size_m:g})")
     try:
         crs = validate_crs(spec.crs)
@@ -249,6 +287,27 @@ def validate_spec(spec: CampaignSpec) -> CampaignSpec:
 
     _check(CRS.from_user_input(crs).is_projected, "--crs", f"{crs} is not a projected CRS (metres)")
     return replace(spec, crs=crs)
+
+
+def parse_track_shift(text: str) -> TrackShift:
+    """A :class:`TrackShift` from ``--track-shift`` text ``FROM_M:TO_M:LATERAL_MM[:VERTICAL_MM]``.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``--track-shift`` and the expected form.
+    """
+    parts = text.strip().split(":")
+    form = "FROM_M:TO_M:LATERAL_MM[:VERTICAL_MM], e.g. 40:50:15 or 40:50:15:-5"
+    if len(parts) not in (3, 4):
+        raise ParameterError(f"--track-shift {text!r}: expected {form}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ParameterError(f"--track-shift {text!r}: every field must be a number ({form})") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ParameterError(f"--track-shift {text!r}: every field must be a finite number ({form})")
+    return TrackShift(values[0], values[1], values[2], values[3] if len(values) == 4 else 0.0)
 
 
 def campaign_spec(preset: str = "demo", **overrides: object) -> CampaignSpec:

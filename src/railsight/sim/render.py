@@ -467,13 +467,16 @@ class Renderer:
         shade[sl] = np.where((gm == SLEEPER_TOP) | (gm == SLEEPER_SIDE), self._sleeper_shade[q], F32(1.0))
         # ---------------------------------------------------------- rails
         w2 = F32(0.5 * sp.rail_head_width_m)
+        heights = world.has_heights  # cant, twist / level faults, vertical shifts: rail tops off z = 0
         with np.errstate(divide="ignore", invalid="ignore"):
             tau_top = -z_st / b  # negative: rail top is above the sleeper plane
-        ext = np.abs(vn * tau_top) * F32(0.5)
-        mid = d + vn * tau_top * F32(0.5)
+            # Candidates must cover the highest rail top anywhere.
+            tau_hi = (F32(world.max_rail_top_dz()) - z_st) / b if heights else tau_top
+        ext = np.abs(vn * tau_hi) * F32(0.5)
+        mid = d + vn * tau_hi * F32(0.5)
         rails = [(k, side) for k in range(len(offs)) for side in ("left", "right")]
         nominal = [float(world.rail_offset(k, s_, np.zeros(1))[0]) for k, s_ in rails]
-        max_def = max([abs(gd.amplitude_mm) / 1000.0 for gd in sp.gauge_defects] + [0.0])
+        max_def = max([abs(gd.amplitude_mm) / 1000.0 for gd in sp.gauge_defects] + [0.0]) + world.max_lateral_shift()
         cand = np.zeros(d.shape, bool)
         for o in nominal:
             cand |= np.abs(mid - F32(o)) < ext + w2 + F32(0.02 + max_def)
@@ -487,7 +490,8 @@ class Renderer:
             vtc = vt[ci]
             uc = u_s[ci]
             sc = srel[ci]
-            d_top = d1 + a * tt - F32(0.5) * kc * vtc * uc * tt * tt
+            d_top0 = d1 + a * tt - F32(0.5) * kc * vtc * uc * tt * tt
+            b_c = b[ci]
             best = np.zeros(ci.size, F32)  # τ of the rail hit (0 = none)
             rm = np.zeros(ci.size, np.uint8)
             rs = np.zeros(ci.size, F32)
@@ -495,6 +499,16 @@ class Renderer:
             s_abs = (sc + F32(ctx.s0)).astype(np.float64)
             for (k, side_) in rails:
                 dr = world.rail_offset(k, side_, s_abs).astype(F32)
+                if heights:
+                    # This rail's top at its own height: first where the ray meets the sleeper
+                    # plane, then once more where it meets that top (the cant ramps 1-2 mm/m).
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        tt = (world.rail_top_dz(k, side_, s_abs).astype(F32) - z_st) / b_c
+                        s_top = s_abs + np.nan_to_num(uc * tt).astype(np.float64)
+                        tt = (world.rail_top_dz(k, side_, s_top).astype(F32) - z_st) / b_c
+                    d_top = d1 + a * tt - F32(0.5) * kc * vtc * uc * tt * tt
+                else:
+                    d_top = d_top0
                 lo_r, hi_r = dr - w2, dr + w2
                 top = np.abs(d_top - dr) <= w2
                 with np.errstate(divide="ignore", invalid="ignore"):
@@ -508,7 +522,7 @@ class Renderer:
                 best = np.where(got, th, best)
                 rm = np.where(got, np.where(top, RAIL_TOP, RAIL_FACE), rm).astype(np.uint8)
                 rs = np.where(got, sc + uc * th, rs)
-                rz = np.where(got, np.where(top, d1 + a * th, z_st + b[ci] * th), rz)
+                rz = np.where(got, np.where(top, d1 + a * th, z_st + b_c * th), rz)
             gi = np.flatnonzero(rm > 0)
             if gi.size:
                 idx = ci[gi] + k0

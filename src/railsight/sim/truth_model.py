@@ -46,8 +46,8 @@ def surface_height(world: World, s: NDArray, d: NDArray) -> NDArray[np.float64]:
     """Height above top of rail of the rendered surface seen from above at track coordinates ``(s, d)``.
 
     The ground profile, raised to the sleeper tops over the sleepers, to the
-    rail tops over the rail heads (gauge defects included) and to the target
-    plates; masts are left out.
+    rail tops over the rail heads (gauge defects, cant, geometry faults and
+    track shifts included) and to the target plates; masts are left out.
     """
     sp = world.spec
     s = np.asarray(s, dtype=np.float64)
@@ -60,7 +60,8 @@ def surface_height(world: World, s: NDArray, d: NDArray) -> NDArray[np.float64]:
     for track in range(len(world.track_offsets)):
         for side in ("left", "right"):
             centre = world.rail_offset(track, side, s)
-            z = np.where(np.abs(d - centre) <= 0.5 * sp.rail_head_width_m, 0.0, z)
+            top = world.rail_top_dz(track, side, s) if world.has_heights else 0.0
+            z = np.where(np.abs(d - centre) <= 0.5 * sp.rail_head_width_m, top, z)
     # Target plates lie flat 5 mm above the highest ground under them (their small yaw jitter ignored).
     half = 0.5 * world.target_plate_size()
     for t in world.targets:

@@ -412,6 +412,30 @@ def study(
         raise typer.Exit(1)
 
 
+@app.command()
+def compare(
+    old: Annotated[Path, typer.Argument(help="The earlier campaign: a project folder, a 'detect --ortho' output folder or its rails.gpkg.")],
+    new: Annotated[Path, typer.Argument(help="The later campaign, likewise (same line, same CRS).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for change.gpkg, compare.json and compare.html.")],
+    overwrite: Annotated[bool, overwrite_option("Replace a non-empty output folder.")] = False,
+    step_m: Annotated[float, typer.Option("--step-m", help="Station spacing along the old centre lines (m).")] = 1.0,
+    threshold_mm: Annotated[float, typer.Option("--threshold-mm", help="List stretches whose shift or change exceeds this (mm).")] = 10.0,
+) -> None:
+    """Change between two campaigns of the same line: per metre each rail's and centre line's shift, gauge and cant change, and the defects new, grown or gone."""
+    from railsight.compare import compare_projects
+    from railsight.core.compare import CompareParams
+
+    run = compare_projects(old, new, output, overwrite=overwrite, params=CompareParams(step_m=step_m, threshold_mm=threshold_mm))
+    s = run.summary
+    if s["vertical_note"]:
+        console.print(f"[yellow]note:[/yellow] {s['vertical_note']}", highlight=False)
+    lateral = s["fields"]["lateral_centre_mm"]
+    out.print(f"{len(s['tracks'])} track(s) matched over {s['overlap_m']:.0f} m, {s['stations']} stations; "
+              f"largest centre-line shift {lateral['max_abs_mm'] if lateral else 'n/a'} mm; {len(s['changes'])} stretch(es) over {threshold_mm:g} mm; "
+              f"defects {s['defects'] or 'none'}")
+    out.print(f"written to [bold]{output}[/bold]: change.gpkg, compare.json, compare.html", soft_wrap=True)
+
+
 def main() -> None:
     """Entry point: run the app, turning user errors into one line and an exit code."""
     # Standalone mode lets the CLI library report usage errors itself (exit 2).

@@ -48,7 +48,7 @@ class Change:
 
 
 def campaign_file(path: Path, world: World, change: Change, geometry: bool = True, from_m: float = 0.0,
-                  to_m: float | None = None) -> Path:
+                  to_m: float | None = None, crs: str = CRS) -> Path:
     """A rails.gpkg of the world's truth lines (track 0 changed), chainage along the alignment (or reversed)."""
     a = world.alignment
     end = a.length_m if to_m is None else to_m
@@ -102,7 +102,7 @@ def campaign_file(path: Path, world: World, change: Change, geometry: bool = Tru
             "track_id": np.concatenate(geo_t).astype(np.int64), "chainage_m": np.concatenate(geo_ch),
             "z_left_m": z_left, "z_right_m": z_right, "cross_level_mm": (z_left - z_right) * 1000.0,
         }))
-    return write_gpkg(path, layers, CRS)
+    return write_gpkg(path, layers, crs)
 
 
 def random_world(seed: int, defects: tuple[GaugeDefect, ...] = ()) -> World:

@@ -5,12 +5,19 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
+import shapely
 
 from core.test_compare import Change, campaign_file, plateau, random_world
+from railsight.core.seams import Polyline
 from railsight.io.layers import layer_names, read_layer
+from railsight.sim.alignment import AlignmentSpec
+from railsight.sim.ortho import OrthoSpec, write_ortho
+from railsight.sim.world import TrackShift, World, WorldSpec
 
 
 def railsight(*args: str | Path) -> subprocess.CompletedProcess[str]:
@@ -71,3 +78,56 @@ def test_compare_refuses_other_crs_no_overlap_and_missing(tmp_path: Path) -> Non
     one_line_error(railsight("compare", old, tmp_path / "nothing", "-o", out), 3, "NEW", "rails.gpkg")
     one_line_error(railsight("compare", old, old, "-o", out, "--step-m", "0"), 2, "step_m")
     assert not out.exists()
+
+
+E2E_SEEDS = (0, 1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", E2E_SEEDS)
+def test_compare_detected_orthos_find_track_shift(tmp_path: Path, seed: int) -> None:
+    """Two top-down orthos of one corridor, the second with TrackShift(15 mm over 10 m); detect --ortho each, compare.
+
+    The figure of issue 18: the shift found within ±5 mm where it is full, no change over 10 mm elsewhere.
+    Each seed draws the curve (R 300-1000 m, either way), the azimuth, the side and place of the shift and the
+    two renders' noise.
+    """
+    rng = np.random.default_rng(seed)
+    crs = "EPSG:32636"
+    spec = AlignmentSpec(length_m=200.0, radius_m=float(rng.uniform(300, 1000)), turn=str(rng.choice(["left", "right"])),
+                         transition_m=20.0, lead_in_m=30.0, curve_length_m=60.0, azimuth_deg=float(rng.uniform(0, 360)))
+    a = float(rng.uniform(60, 80))
+    lateral = float(rng.choice([-1.0, 1.0])) * 15.0
+    shift = TrackShift(from_m=a, to_m=a + 10.0, lateral_mm=lateral)
+    base = WorldSpec(alignment=spec, seed=seed)
+    window = OrthoSpec(50.0, 100.0, seed=10 * seed + 1)
+    write_ortho(tmp_path / "old.tif", World(base), window, crs)
+    write_ortho(tmp_path / "new.tif", World(replace(base, track_shifts=(shift,))), replace(window, seed=10 * seed + 2), crs)
+    for name in ("old", "new"):
+        r = railsight("detect", "--ortho", tmp_path / f"{name}.tif", "-o", tmp_path / name)
+        assert r.returncode == 0, r.stderr
+    out = tmp_path / "cmp"
+    r = railsight("compare", tmp_path / "old", tmp_path / "new", "-o", out)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "compare.json").read_text())
+    assert not s["vertical"]  # detect --ortho has no surface model: no geometry layer
+    assert len(s["tracks"]) == 1 and s["tracks"][0]["overlap_m"] >= 45.0
+    lay = read_layer(out / "change.gpkg", "stations", crs)
+    st = lay.attributes
+    # Where each station is on the alignment, and whether the old campaign's chainage runs along it (left is + then).
+    truth = Polyline(World(base).alignment.offset_points(np.arange(0.0, 200.01, 0.25), 0.0)[:, :2])
+    ch = truth.locate(shapely.get_coordinates(np.asarray(lay.geometries, dtype=object)))[0]
+    expect = lateral * float(np.sign(np.polyfit(st["chainage_m"], ch, 1)[0]))
+    full = (ch >= a + 2.0) & (ch <= a + 8.0)  # the ramps are inside the stretch
+    assert full.sum() >= 5
+    for name in ("lateral_left_mm", "lateral_right_mm", "lateral_centre_mm"):
+        v = st[name]
+        assert np.all(np.isfinite(v[full])) and np.abs(v[full] - expect).max() <= 5.0, (name, v[full])
+        elsewhere = v[(ch < a) | (ch > a + 10.0)]
+        assert np.isfinite(elsewhere).sum() >= 30 and np.nanmax(np.abs(elsewhere)) <= 10.0, name
+    g = st["gauge_change_mm"]
+    assert np.nanmax(np.abs(g)) <= 10.0
+    keys = ("lateral_left_mm", "lateral_right_mm", "lateral_centre_mm")
+    worst_in = max(float(np.nanmax(np.abs(st[k][full] - expect))) for k in keys)
+    worst_out = max(float(np.nanmax(np.abs(st[k][(ch < a) | (ch > a + 10)]))) for k in (*keys, "gauge_change_mm"))
+    print(f"seed {seed}: shift {expect:+.0f} mm at {a:.1f} m: worst error in the shift {worst_in:.2f} mm, largest elsewhere {worst_out:.2f} mm")

@@ -112,8 +112,9 @@ def compare_projects(old: Path, new: Path, out_dir: Path, overwrite: bool = Fals
                               f"over {p.min_overlap_m:g} m", hint="compare two campaigns of the same line")
     note = None
     if not res.vertical:
-        lacking = [str(f) for f, c in ((old_file, old_c), (new_file, new_c)) if c.geometry is None]
-        note = f"vertical shift and cant not computed: no 'geometry' layer in {' and '.join(lacking)} (lateral shift and gauge only)"
+        why = [f"no 'geometry' layer in {f}" if c.geometry is None else f"no rail-top heights in {f}'s geometry layer (no surface model)"
+               for f, c in ((old_file, old_c), (new_file, new_c)) if not cc.has_heights(c)]
+        note = f"vertical shift and cant not computed: {'; '.join(why)} (lateral shift and gauge only)"
     summary = _summary(old_file, new_file, old_crs, res, p, note)
     with atomic_dir(out_dir) as tmp:
         write_change_gpkg(tmp / "change.gpkg", res, old_crs)

@@ -9,7 +9,7 @@ tested too.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -217,3 +217,90 @@ def test_partial_overlap_and_no_overlap(tmp_path: Path) -> None:
 def test_params_validated() -> None:
     with pytest.raises(Exception, match="step_m"):
         cc.CompareParams(step_m=0)
+
+
+def world_file(path: Path, world: World, heights: bool = True) -> Path:
+    """A rails.gpkg straight from the simulator's truth (rail lines, centre lines, gauge, and a geometry layer of rail-top heights)."""
+    s = world.chainages(0.25)
+    every = np.arange(0, len(s), 4)
+    rails, cls = world.rail_lines(0.25), world.centerlines(0.25)
+    vec = sm.TrackVectors()
+    gxy, gt, gch, gmm, z_l, z_r = [], [], [], [], [], []
+    for k in range(len(world.track_offsets)):
+        vec.rails += [sm.RailLine(rails[(k, side)][:, :2], k, side) for side in ("left", "right")]
+        vec.centerlines.append(sm.CentreLine(cls[k][:, :2], k))
+        gxy.append(cls[k][every, :2])
+        gt.append(np.full(len(every), k, np.int64))
+        gch.append(s[every])
+        gmm.append(world.gauge_profile(k, 0.25)[1][every])
+        z_l.append(rails[(k, "left")][every, 2])
+        z_r.append(rails[(k, "right")][every, 2])
+    g = np.concatenate(gmm)
+    vec.gauge = sm.GaugeTable(np.vstack(gxy), np.concatenate(gt), np.concatenate(gch), g, g - 1435.0, np.full(len(g), "ok", dtype=object))
+    zl, zr = np.concatenate(z_l), np.concatenate(z_r)
+    if not heights:
+        zl, zr = np.full_like(zl, np.nan), np.full_like(zr, np.nan)
+    xy = np.vstack(gxy)
+    geo = point_layer("geometry", xy[:, 0], xy[:, 1], attributes={
+        "track_id": np.concatenate(gt), "chainage_m": np.concatenate(gch), "z_left_m": zl, "z_right_m": zr,
+        "cross_level_mm": (zl - zr) * 1000.0})
+    return write_gpkg(path, [*rails_layers(vec), geo], CRS)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sim_truth_cant_twist_and_track_shift(tmp_path: Path, seed: int) -> None:
+    """The simulator's own world (cant on the curve) twice, the second with a TrackShift (lateral and vertical) and a twist.
+
+    Shifts and cant change come out as the world's truth says (World.centre_offset, rail_top_dz, cross_level), and
+    the 100 mm design cant, the same in both, is no change.
+    """
+    from railsight.sim.world import GeometryFault, TrackShift
+
+    rng = np.random.default_rng(200 + seed)
+    spec = AlignmentSpec(length_m=180.0, radius_m=float(rng.uniform(300, 1000)), turn=str(rng.choice(["left", "right"])),
+                         transition_m=30.0, lead_in_m=30.0, curve_length_m=60.0, azimuth_deg=float(rng.uniform(0, 360)))
+    base = WorldSpec(alignment=spec, cant_mm=100.0, second_track=[None, "left", "right"][seed], seed=seed)
+    a = float(rng.uniform(20, 60))
+    shift = TrackShift(a, a + 10.0, lateral_mm=float(rng.choice([-15.0, 15.0])), vertical_mm=float(rng.uniform(-20, 20)))
+    twist = GeometryFault("twist", 120.0, 9.0, float(rng.choice([-12.0, 12.0])), rail=str(rng.choice(["left", "right"])))
+    w_old = World(base)
+    w_new = World(replace(base, track_shifts=(shift,), geometry_faults=(twist,)))
+    old, _ = read_campaign(world_file(tmp_path / "old.gpkg", w_old))
+    new, _ = read_campaign(world_file(tmp_path / "new.gpkg", w_new))
+    res = cc.compare_campaigns(old, new)
+    assert res.vertical
+    st = res.stations
+    t0 = st.track_id == 0
+    s = st.chainage_m[t0]
+    v = {k: x[t0] for k, x in st.values.items()}
+    truth = {
+        "lateral_centre_mm": (w_new.centre_offset(0, s) - w_old.centre_offset(0, s)) * 1000,
+        "lateral_left_mm": (w_new.rail_offset(0, "left", s) - w_old.rail_offset(0, "left", s)) * 1000,
+        "lateral_right_mm": (w_new.rail_offset(0, "right", s) - w_old.rail_offset(0, "right", s)) * 1000,
+        "vertical_left_mm": (w_new.rail_top_dz(0, "left", s) - w_old.rail_top_dz(0, "left", s)) * 1000,
+        "vertical_right_mm": (w_new.rail_top_dz(0, "right", s) - w_old.rail_top_dz(0, "right", s)) * 1000,
+        "vertical_centre_mm": (w_new.centre_dz(0, s) - w_old.centre_dz(0, s)) * 1000,
+        "cant_change_mm": (w_new.cross_level(0, s) - w_old.cross_level(0, s)) * 1000,
+        "cant_old_mm": w_old.cross_level(0, s) * 1000,
+    }
+    assert np.nanmax(np.abs(truth["cant_old_mm"])) == pytest.approx(100.0, abs=0.5)  # the design cant is there
+    for name, want in truth.items():
+        assert np.all(np.isfinite(v[name])), name
+        # Medians over one metre of samples against the value at the station: a ramp of 15 mm over 2 m moves 3.75 mm per 0.5 m.
+        assert np.max(np.abs(v[name] - want)) <= 2.0, (name, float(np.max(np.abs(v[name] - want))))
+    peak = int(np.argmin(np.abs(s - twist.peak_chainage_m)))
+    assert v["cant_change_mm"][peak] == pytest.approx(twist.amplitude_mm, abs=1.0)
+    quiet = (s < a - 1) | ((s > a + 11) & (s < 119)) | (s > 130)
+    for name in cc.CHANGE_FIELDS:
+        assert np.nanmax(np.abs(v[name][quiet])) <= 1.0, name
+    assert any(x.parameter == "cant_change_mm" and 119 <= x.from_m <= x.to_m <= 130 for x in res.stretches)
+
+
+def test_geometry_layer_without_heights_is_no_vertical(tmp_path: Path) -> None:
+    """A geometry layer whose heights are NaN (detect without a surface model) gives no vertical shift, not a NaN one."""
+    w = random_world(0)
+    old, _ = read_campaign(world_file(tmp_path / "old.gpkg", w, heights=False))
+    new, _ = read_campaign(world_file(tmp_path / "new.gpkg", w))
+    assert old.geometry is not None and not cc.has_heights(old) and cc.has_heights(new)
+    res = cc.compare_campaigns(old, new)
+    assert not res.vertical and np.all(np.isnan(res.stations.values["cant_change_mm"]))

@@ -40,6 +40,7 @@ __all__ = [
     "TrackMatch",
     "compare_campaigns",
     "densify",
+    "has_heights",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -386,7 +387,7 @@ def _compare_piece(poly: Polyline, offset: float, old_track: int, new_track: int
     gn = _points_at(poly, new.gauge, new_track, s_st, half, ("gauge_mm",), p.match_distance_m)["gauge_mm"]
     v |= {"gauge_old_mm": go, "gauge_new_mm": gn, "gauge_change_mm": gn - go}
     nan = np.full(len(s_st), np.nan)
-    if vertical and old.geometry is not None and new.geometry is not None:
+    if vertical and old.geometry is not None and new.geometry is not None:  # (the first implies the others; mypy needs them)
         names = ("z_left_m", "z_right_m", "cross_level_mm")
         zo = _points_at(poly, old.geometry, old_track, s_st, half, names, p.match_distance_m)
         zn = _points_at(poly, new.geometry, new_track, s_st, half, names, p.match_distance_m)
@@ -467,6 +468,12 @@ def _defect_changes(old: Campaign, new: Campaign, matches: list[TrackMatch], pie
 
 
 # --------------------------------------------------------------------------- the comparison
+def has_heights(c: Campaign) -> bool:
+    """Whether a campaign's geometry layer has rail-top heights (a detect without a surface model writes NaN)."""
+    g = c.geometry
+    return g is not None and all(k in g.values and bool(np.any(np.isfinite(g.values[k]))) for k in ("z_left_m", "z_right_m"))
+
+
 def compare_campaigns(old: Campaign, new: Campaign, params: CompareParams | None = None) -> CompareResult:
     """Match the tracks of two campaigns and difference them station by station.
 
@@ -485,7 +492,7 @@ def compare_campaigns(old: Campaign, new: Campaign, params: CompareParams | None
         ``geometry`` layer), and the tracks of either side left unmatched.
     """
     p = params or CompareParams()
-    vertical = old.geometry is not None and new.geometry is not None
+    vertical = has_heights(old) and has_heights(new)
     matches: list[TrackMatch] = []
     pieces: dict[int, tuple[Polyline, float]] = {}
     cols: list[dict[str, FloatArray]] = []

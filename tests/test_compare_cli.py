@@ -13,8 +13,9 @@ import pytest
 import shapely
 
 from core.test_compare import Change, campaign_file, plateau, random_world
-from railsight.core.seams import Polyline
+from railsight.core.seams import Polyline, TrackVectors
 from railsight.io.layers import layer_names, read_layer
+from railsight.io.rails_gpkg import write_rails_gpkg
 from railsight.sim.alignment import AlignmentSpec
 from railsight.sim.ortho import OrthoSpec, write_ortho
 from railsight.sim.world import TrackShift, World, WorldSpec
@@ -77,6 +78,8 @@ def test_compare_refuses_other_crs_no_overlap_and_missing(tmp_path: Path) -> Non
     one_line_error(railsight("compare", old, far, "-o", out), 5, "do not overlap")
     one_line_error(railsight("compare", old, tmp_path / "nothing", "-o", out), 3, "NEW", "rails.gpkg")
     one_line_error(railsight("compare", old, old, "-o", out, "--step-m", "0"), 2, "step_m")
+    empty = write_rails_gpkg(tmp_path / "empty.gpkg", TrackVectors(), "EPSG:32636")  # detect found no track
+    one_line_error(railsight("compare", old, empty, "-o", out), 5, "empty.gpkg", "no track")
     assert not out.exists()
 
 

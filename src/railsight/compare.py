@@ -106,6 +106,9 @@ def compare_projects(old: Path, new: Path, out_dir: Path, overwrite: bool = Fals
     if old_crs != new_crs:
         raise InputError(f"{old_file} is in {old_crs}, {new_file} in {new_crs}: the campaigns must be in one CRS",
                          hint="reproject one campaign's orthophoto into the other's CRS and rerun detect on it")
+    for f, c in ((old_file, old_c), (new_file, new_c)):
+        if not c.centerlines:
+            raise ProcessingError(f"{f}: no track in it (its 'centerlines' layer is empty)", hint="check that campaign's detect results")
     res = cc.compare_campaigns(old_c, new_c, p)
     if not res.matches:
         raise ProcessingError(f"{old_file} and {new_file} do not overlap: no track of one runs within {p.match_distance_m:g} m of the other's "

@@ -244,8 +244,10 @@ def densify(xy: NDArray[Any], step_m: float = 0.25) -> FloatArray:
         return p
     seg = np.hypot(*np.diff(p, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    extra = [np.linspace(s[i], s[i + 1], int(np.ceil(seg[i] / step_m)) + 1)[:-1] for i in range(len(seg)) if seg[i] > 0]
-    q = np.concatenate([*extra, [s[-1]]]) if extra else s[-1:]
+    n = np.where(seg > 0, np.ceil(seg / step_m), 0).astype(np.int64)  # points per segment, its start included
+    first = np.repeat(np.arange(len(seg)), n)
+    k = np.arange(len(first)) - np.repeat(np.cumsum(n) - n, n)
+    q = np.concatenate([s[first] + seg[first] * k / np.maximum(n[first], 1), s[-1:]])
     return np.stack([np.interp(q, s, p[:, 0]), np.interp(q, s, p[:, 1])], axis=1)
 
 
@@ -260,18 +262,26 @@ def _project(poly: Polyline, xy: NDArray[Any]) -> tuple[FloatArray, FloatArray, 
 
 
 def _station_median(s_st: FloatArray, s: FloatArray, v: FloatArray, half: float) -> FloatArray:
-    """Median of the samples ``v`` at ``s`` within ``half`` of each station (NaN where none)."""
+    """Median of the samples ``v`` at ``s`` within ``half`` of their nearest station (NaN where none); stations ascending."""
     out = np.full(len(s_st), np.nan)
-    ok = np.isfinite(v)
+    ok = np.isfinite(v) & np.isfinite(s)
     s, v = s[ok], v[ok]
-    if len(s) == 0:
+    if len(s) == 0 or len(s_st) == 0:
         return out
-    order = np.argsort(s)
-    s, v = s[order], v[order]
-    lo = np.searchsorted(s, s_st - half, side="left")
-    hi = np.searchsorted(s, s_st + half, side="right")
-    for i in np.flatnonzero(hi > lo):
-        out[i] = float(np.median(v[lo[i]:hi[i]]))
+    # Nearest station of each sample (the windows do not overlap when the stations are a step apart).
+    j = np.clip(np.searchsorted(s_st, s), 1, max(1, len(s_st) - 1)) if len(s_st) > 1 else np.zeros(len(s), np.int64)
+    if len(s_st) > 1:
+        j = np.where(np.abs(s - s_st[j - 1]) <= np.abs(s - s_st[j]), j - 1, j)
+    near = np.abs(s - s_st[j]) <= half + 1e-9
+    j, v = j[near], v[near]
+    if len(j) == 0:
+        return out
+    order = np.lexsort((v, j))
+    j, v = j[order], v[order]
+    stations, start, count = np.unique(j, return_index=True, return_counts=True)
+    lo = start + (count - 1) // 2
+    hi = start + count // 2
+    out[stations] = 0.5 * (v[lo] + v[hi])
     return out
 
 

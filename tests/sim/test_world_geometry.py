@@ -23,6 +23,9 @@ from railsight.sim.render import RAIL_TOP, Renderer, RenderSettings
 from railsight.sim.truth_model import surface_height
 from railsight.sim.world import GeometryFault, TrackShift, World, WorldSpec, world_spec_from_dict
 
+# The module's fixtures are built once: keep its tests on one xdist worker.
+pytestmark = pytest.mark.xdist_group("world_geometry")
+
 ALIGN = AlignmentSpec(length_m=200.0, radius_m=300.0, turn="left", transition_m=30.0, curve_length_m=60.0, lead_in_m=40.0)
 # Elements: straight 0-40, clothoid 40-70, arc 70-130, clothoid 130-160, straight 160-200.
 FAULTS = (

@@ -433,7 +433,7 @@ def compare(
     run = compare_projects(old, new, output, overwrite=overwrite, params=CompareParams(step_m=step_m, threshold_mm=threshold_mm))
     s = run.summary
     if s["vertical_note"]:
-        console.print(f"[yellow]note:[/yellow] {s['vertical_note']}", highlight=False)
+        console.print(f"[yellow]note:[/yellow] {s['vertical_note']}", highlight=False, soft_wrap=True)  # a path is never cut mid-word
     lateral = s["fields"]["lateral_centre_mm"]
     out.print(f"{len(s['tracks'])} track(s) matched over {s['overlap_m']:.0f} m, {s['stations']} stations; "
               f"largest centre-line shift {lateral['max_abs_mm'] if lateral else 'n/a'} mm; {len(s['changes'])} stretch(es) over {threshold_mm:g} mm; "

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from railsight.core.seams import Polyline
+from railsight.core.seams import DefectLine, Polyline
 from railsight.errors import ParameterError
 
 __all__ = [
@@ -34,7 +34,6 @@ __all__ = [
     "CompareParams",
     "CompareResult",
     "DefectChange",
-    "DefectRecord",
     "PointSamples",
     "StationTable",
     "TrackMatch",
@@ -119,19 +118,6 @@ class PointSamples:
         return PointSamples(np.zeros((0, 2)), np.zeros(0, np.int64), {k: np.zeros(0) for k in names})
 
 
-@dataclass(frozen=True)
-class DefectRecord:
-    """One defect stretch of a campaign (the ``defects`` layer)."""
-
-    coords: FloatArray
-    track_id: int
-    from_m: float
-    to_m: float
-    max_deviation_mm: float
-    status: str
-    parameter: str = "gauge"
-
-
 @dataclass
 class Campaign:
     """What one campaign's ``rails.gpkg`` holds, as plain records.
@@ -154,7 +140,7 @@ class Campaign:
     rails: list[tuple[int, str, FloatArray]] = field(default_factory=list)
     centerlines: list[tuple[int, FloatArray]] = field(default_factory=list)
     gauge: PointSamples = field(default_factory=lambda: PointSamples.empty("gauge_mm", "chainage_m"))
-    defects: list[DefectRecord] = field(default_factory=list)
+    defects: list[DefectLine] = field(default_factory=list)
     geometry: PointSamples | None = None
 
 

@@ -103,7 +103,7 @@ class GaugeTable:
 
 @dataclass
 class DefectLine:
-    """A stretch of gauge out of tolerance along a track's centre line."""
+    """A stretch out of tolerance along a track's centre line (``parameter``: what is out; detect writes gauge ones)."""
 
     coords: FloatArray
     track_id: int
@@ -111,6 +111,7 @@ class DefectLine:
     to_m: float
     max_deviation_mm: float
     status: str
+    parameter: str = "gauge"
 
 
 @dataclass

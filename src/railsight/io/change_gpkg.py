@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from railsight.core import compare as cc
+from railsight.core.seams import DefectLine
 from railsight.errors import InputError
 from railsight.io.gpkg import Layer, line_layer, point_layer, write_gpkg
 
@@ -119,8 +120,8 @@ def read_campaign(path: str | os.PathLike[str]) -> tuple[cc.Campaign, str | None
         for i, g in enumerate(geoms):
             parts = _parts(g)
             coords = np.vstack(parts) if parts else np.zeros((0, 2))
-            camp.defects.append(cc.DefectRecord(coords, int(a["track_id"][i]), float(a["from_m"][i]), float(a["to_m"][i]),
-                                                float(a["max_deviation_mm"][i]), str(a["status"][i]), str(par[i] or "gauge")))
+            camp.defects.append(DefectLine(coords, int(a["track_id"][i]), float(a["from_m"][i]), float(a["to_m"][i]),
+                                            float(a["max_deviation_mm"][i]), str(a["status"][i]), str(par[i] or "gauge")))
     return camp, file_crs(p)
 
 
